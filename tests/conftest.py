@@ -1,0 +1,117 @@
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import jax  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import wbc_jax  # noqa: E402
+from wbc_jax import RobotState  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def icub():
+    return wbc_jax.load_robot("iCubGazeboV2_5")
+
+
+def random_state(robot, rng, base_speed=1.0, joint_speed=1.0):
+    """A random state: joint angles within limits, random base rotation and velocities."""
+    m = robot.mj_model
+    lo, hi = [], []
+    for name in robot.joint_names:
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if m.jnt_limited[j]:
+            lo.append(m.jnt_range[j, 0]), hi.append(m.jnt_range[j, 1])
+        else:
+            lo.append(-np.pi), hi.append(np.pi)
+    q = rng.uniform(lo, hi)
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+    return RobotState(
+        base_position=rng.normal(size=3), base_quaternion=quat, joint_positions=q,
+        base_velocity=base_speed * rng.normal(size=6), joint_velocities=joint_speed * rng.normal(size=robot.n_joints),
+    )
+
+
+def mj_data_at(robot, state):
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    qpos, qvel = state.to_mujoco(robot)
+    d.qpos[:], d.qvel[:] = np.asarray(qpos), np.asarray(qvel)
+    mujoco.mj_forward(m, d)
+    return d
+
+
+def mixed_T(robot, state):
+    """Tinv with nu_mujoco = Tinv @ nu_mixed."""
+    T = np.eye(robot.nv)
+    if robot.floating_base:
+        T[3:6, 3:6] = np.asarray(state.base_rotation).T
+    return T
+
+
+def assert_rel(actual, expected, rtol, atol_scale=1e-12):
+    actual, expected = np.asarray(actual), np.asarray(expected)
+    assert actual.shape == expected.shape, (actual.shape, expected.shape)
+    err = np.max(np.abs(actual - expected))
+    scale = np.max(np.abs(expected)) + atol_scale
+    assert err <= rtol * scale, f"max error {err:.3e} > {rtol:g} x {scale:.3e}"
+
+
+FRAMES = ("l_sole", "r_sole", "r_hand", "chest", "l_sole_contact")
+
+
+def _evaluate(robot, state, nudot):
+    """All dynamics quantities from one evaluation of the stages (one compilation).
+
+    Uses the same internal functions the public ones wrap;
+    ``test_public_functions_equal_shared_evaluation`` checks the wrappers.
+    """
+    from wbc_jax.dynamics import _stages as S, centroidal as C, frames as F, rigid_body as RB
+    from wbc_jax.dynamics.regressor import regressor
+
+    st = S.stages(robot, state)
+    M = RB._mass_matrix(robot, st)
+    h = RB._rne(robot, st)
+    qacc = RB._qacc(robot, st, nudot)
+    ID = RB._rne(robot, st, qacc)
+    rhs = ID - h
+    out = {"M": M, "h": h, "ID": ID, "Y": regressor(robot, state, nudot), "com": C._com(robot, st),
+           "mass": C.total_mass(robot), "FD": jax.numpy.linalg.solve(M, rhs)}
+    frames = [f for f in FRAMES if f in robot.frame_names] or list(robot.frame_names[:3])
+    out["frames"] = {}
+    for f in frames:
+        fid = robot.frame_id(f)
+        pos, rot, _ = S.point_kinematics(robot, st, fid)
+        out["frames"][f] = (pos, rot, F._frame_jacobian(robot, st, fid), F._frame_bias_acceleration(robot, st, fid))
+    if robot.floating_base:
+        A, _ = C._cmm(robot, st)
+        out.update(A_G=A, hG=A @ state.generalized_velocity(), Jcom=A[:3] / out["mass"],
+                   hGdot_bias=C._centroidal_bias(robot, st))
+    return out
+
+
+evaluate = jax.jit(_evaluate)
+
+
+class _Jitted:
+    """``wbc_jax.dynamics`` functions, each compiled once per test session (frame names static)."""
+
+    def __init__(self):
+        self._cache = {}
+
+    def __getattr__(self, name):
+        from wbc_jax import dynamics
+
+        if name not in self._cache:
+            fn = getattr(dynamics, name)
+            static = (2,) if name.startswith("frame_") else ()
+            self._cache[name] = jax.jit(fn, static_argnums=static)
+        return self._cache[name]
+
+
+jitted = _Jitted()

@@ -1,0 +1,92 @@
+"""Every dynamics quantity against MuJoCo C, after the explicit change of velocity representation."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from tests.conftest import assert_rel, evaluate, jitted as D, mixed_T, mj_data_at, random_state
+
+N_STATES = 8
+
+
+@pytest.fixture(scope="module")
+def cases(icub):
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(N_STATES):
+        s = random_state(icub, rng)
+        nudot = rng.normal(size=icub.nv)
+        out.append((s, nudot, evaluate(icub, s, nudot)))
+    return out
+
+
+def test_mass_matrix_matches_mj_fullM(icub, cases):
+    m = icub.mj_model
+    for s, _, r in cases:
+        d = mj_data_at(icub, s)
+        Mmj = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, Mmj)
+        Mmj -= np.diag(m.dof_armature)
+        T = mixed_T(icub, s)
+        assert_rel(r["M"], T.T @ Mmj @ T, 1e-9)
+
+
+def test_bias_gravity_and_inverse_dynamics_match_mj_rne(icub, cases):
+    m = icub.mj_model
+    for s, nudot, r in cases:
+        d = mj_data_at(icub, s)
+        T = mixed_T(icub, s)
+        assert_rel(r["h"], T.T @ d.qfrc_bias, 1e-9)
+        d.qacc[:] = T @ nudot  # d/dt Tinv contributes nothing (see wbc_jax.robot.robot)
+        out = np.zeros(m.nv)
+        mujoco.mj_rne(m, d, 1, out)
+        assert_rel(r["ID"], T.T @ out, 1e-9)
+        d.qvel[:] = 0
+        mujoco.mj_comVel(m, d)  # mj_rne reads cvel
+        mujoco.mj_rne(m, d, 0, out)
+        assert_rel(D.generalized_gravity(icub, s), T.T @ out, 1e-9)
+
+
+def test_frame_kinematics_match_mj_jac_and_mj_jacDot(icub, cases):
+    m = icub.mj_model
+    for s, _, r in cases:
+        d = mj_data_at(icub, s)
+        T = mixed_T(icub, s)
+        for f, (pos, rot, J, Jdnu) in r["frames"].items():
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f)
+            assert_rel(pos, d.site_xpos[sid], 1e-12)
+            assert_rel(rot, d.site_xmat[sid].reshape(3, 3), 1e-12)
+            jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            mujoco.mj_jacSite(m, d, jp, jr, sid)
+            assert_rel(J, np.vstack([jp, jr]) @ T, 1e-9)
+            mujoco.mj_jacDot(m, d, jp, jr, d.site_xpos[sid], m.site_bodyid[sid])
+            assert_rel(Jdnu, np.vstack([jp, jr]) @ d.qvel, 1e-9)
+
+
+def test_com_and_centroidal_momentum_match_subtree_quantities(icub, cases):
+    m = icub.mj_model
+    for s, _, r in cases:
+        d = mj_data_at(icub, s)
+        mujoco.mj_subtreeVel(m, d)
+        mass = m.body_subtreemass[1]
+        assert_rel(r["mass"], mass, 1e-12)
+        assert_rel(r["com"], d.subtree_com[1], 1e-12)
+        assert_rel(r["hG"][:3], mass * d.subtree_linvel[1], 1e-9)
+        assert_rel(r["hG"][3:], d.subtree_angmom[1], 1e-9)
+        assert_rel(np.asarray(r["Jcom"]) @ np.asarray(s.generalized_velocity()), d.subtree_linvel[1], 1e-9)
+
+
+def test_centroidal_momentum_matrix_sums_body_momenta(icub, cases):
+    """A_G nu equals the sum over bodies of [m v_c; I w + (c_i - c) x m v_c] (mj_objectVelocity)."""
+    m = icub.mj_model
+    s, _, r = cases[0]
+    d = mj_data_at(icub, s)
+    c = d.subtree_com[1]
+    P, L = np.zeros(3), np.zeros(3)
+    for b in range(1, m.nbody):
+        v = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, b, v, 0)
+        R = d.ximat[b].reshape(3, 3)
+        P += m.body_mass[b] * v[3:]
+        L += R @ np.diag(m.body_inertia[b]) @ R.T @ v[:3] + np.cross(d.xipos[b] - c, m.body_mass[b] * v[3:])
+    assert_rel(r["hG"], np.concatenate([P, L]), 1e-9)
