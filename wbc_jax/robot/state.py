@@ -98,11 +98,13 @@ class RobotState:
         """Check shapes against ``robot`` (works under ``jit``: shapes are static) and,
         when the values are concrete, refuse a zero or non-finite quaternion."""
         check_state_shapes(robot, self)
-        q = self.base_quaternion
-        if not isinstance(q, jax.core.Tracer):
-            n = np.linalg.norm(np.asarray(q), axis=-1)
-            if not np.all(np.isfinite(n)) or np.any(n < 1e-6):
-                raise StateError(f"base_quaternion must be a non-zero finite wxyz quaternion, got {np.asarray(q)}")
+        try:
+            q = np.asarray(self.base_quaternion)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            return self  # traced: see state_is_valid for the in-jit flag
+        n = np.linalg.norm(q, axis=-1)
+        if not np.all(np.isfinite(n)) or np.any(n < 1e-6):
+            raise StateError(f"base_quaternion must be a non-zero finite wxyz quaternion, got {q}")
         return self
 
 
