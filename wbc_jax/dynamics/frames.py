@@ -4,8 +4,6 @@ angular velocity, world axes; rows ``[linear; angular]``)."""
 from __future__ import annotations
 
 import jax.numpy as jnp
-from mujoco import mjx
-
 from wbc_jax.dynamics import _stages as S
 
 
@@ -18,8 +16,14 @@ def frame_pose(robot, state, frame: str):
 
 
 def _frame_jacobian(robot, st, fid: int):
+    # MJX's ``jac`` with the supporting-dof mask built once on the host instead of by a
+    # scan over the tree at every call.
     pos, _, b = S.point_kinematics(robot, st, fid)
-    jacp, jacr = mjx.jac(robot.mjx_model, st.d, pos, b)
+    cdof = st.d.cdof
+    offset = pos - st.d.subtree_com[robot.info.root_body]
+    mask = jnp.asarray(robot.info.dof_ancestors[b], cdof.dtype)
+    jacp = (cdof[:, 3:] + jnp.cross(cdof[:, :3], offset)) * mask[:, None]
+    jacr = cdof[:, :3] * mask[:, None]
     J = jnp.concatenate([jacp.T, jacr.T], 0)
     return S.to_mixed_cols(st.R_base, J) if robot.floating_base else J
 
@@ -32,7 +36,8 @@ def frame_jacobian(robot, state, frame: str):
 def _frame_bias_acceleration(robot, st, fid: int):
     pos, _, b = S.point_kinematics(robot, st, fid)
     ref = st.d.subtree_com[robot.info.root_body]
-    cacc = S.bias_accelerations(robot, st)[b]
+    anc = jnp.asarray(robot.info.dof_ancestors[b], st.qvel.dtype)
+    cacc = anc @ (st.d.cdof_dot * st.qvel[:, None])
     cvel = st.d.cvel[b]
     r = pos - ref
     w = cvel[:3]
