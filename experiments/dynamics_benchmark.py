@@ -60,6 +60,7 @@ def main(argv=None):
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     ap.add_argument("--out", default="results/dynamics_benchmark.json")
     ap.add_argument("--no-peer", action="store_true", help="skip mjx.forward")
+    ap.add_argument("--no-estimation", action="store_true", help="skip the estimation benchmark")
     args = ap.parse_args(argv)
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -139,6 +140,27 @@ def main(argv=None):
               f"{row.get('forward_samples_per_s', float('nan')):>17.4g} | {row.get('ratio', float('nan')):>6.2f} | "
               f"{row.get('roofline_fraction', float('nan')):>8.2%}", flush=True)
         results_path.write_text(json.dumps(dict(meta, results=rows), indent=2))
+    # Batched external-wrench estimation: all six F/T sensors, four wrench contacts (both
+    # soles and both forearms), one per sub-tree.
+    if not args.no_estimation and robot.ft_sensors:
+        from wbc_jax import estimation as E
+
+        names = [c for c in ("l_sole_contact", "r_sole_contact", "l_forearm", "r_forearm") if c in robot.frame_names]
+        contacts = [E.Contact(c, (0.0, 0.0, 0.0)) for c in names]
+
+        def estimate(r, st, acc, ft):
+            return jax.vmap(lambda x, a, f: E.estimate_external_wrenches(r, x, a, f, contacts).wrenches)(st, acc, ft)
+
+        est_rows = []
+        print(f"estimation ({len(robot.ft_sensors)} F/T sensors, {len(contacts)} contacts):")
+        for n in batches:
+            st = _random_states(robot, n, rng, dtype)
+            acc = jnp.asarray(rng.normal(size=(n, robot.nv)), dtype)
+            ft = jnp.asarray(rng.normal(size=(n, len(robot.ft_sensors), 6)), dtype)
+            c_e, t_e, _ = _time(estimate, (robot, st, acc, ft), repeats)
+            est_rows.append(dict(batch=n, compile_s=c_e, run_s=t_e, samples_per_s=n / t_e))
+            print(f"{n:>7} | compile {c_e:6.2f} s | run {t_e * 1e3:9.3f} ms | {n / t_e:10.4g} samples/s", flush=True)
+            results_path.write_text(json.dumps(dict(meta, results=rows, estimation=est_rows), indent=2))
     print(f"wrote {results_path}")
     return rows
 
