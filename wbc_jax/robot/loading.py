@@ -121,4 +121,4 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
         ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1,
     )
     mx = mjx.put_model(m, impl="jax")
-    return Robot(mx, jnp.asarray(inertial_parameters_from_mujoco(m)), info)
+    return Robot.create(mx, jnp.asarray(inertial_parameters_from_mujoco(m)), info)

@@ -80,6 +80,7 @@ class RobotInfo:
     ft_sensors: tuple
     dof_ancestors: np.ndarray  # (nbody, nv) 1 where dof k moves body i
     root_body: int
+    mjx_treedef: Any = None  # tree structure of the MJX model (its static part)
 
     def frame_id(self, name: str) -> int:
         try:
@@ -93,11 +94,26 @@ class RobotInfo:
 
 @dataclasses.dataclass(frozen=True)
 class Robot:
-    """A robot: ``mjx_model`` and ``inertial_params`` are traced; ``info`` is static."""
+    """A robot: the MJX model's arrays and ``inertial_params`` are traced; ``info`` is static.
 
-    mjx_model: Any
+    The MJX model is stored flattened (``mjx_leaves`` + ``info.mjx_treedef``): flattening an
+    ``mjx.Model`` hashes its NumPy metadata (~0.4 ms on a CPU), which would otherwise be paid
+    at every call of a jitted function taking the robot as an argument.
+    """
+
+    mjx_leaves: tuple
     inertial_params: jax.Array  # (n_bodies, 10)
     info: RobotInfo
+
+    @staticmethod
+    def create(mjx_model, inertial_params, info: RobotInfo) -> "Robot":
+        leaves, treedef = jax.tree_util.tree_flatten(mjx_model)
+        return Robot(tuple(leaves), inertial_params, dataclasses.replace(info, mjx_treedef=treedef))
+
+    @property
+    def mjx_model(self):
+        """The ``mjx.Model`` (rebuilt from its leaves; cheap, and free under ``jit``)."""
+        return jax.tree_util.tree_unflatten(self.info.mjx_treedef, self.mjx_leaves)
 
     # --- metadata -------------------------------------------------------------------
     @property
@@ -184,7 +200,7 @@ class Robot:
                 f"{len(self.frame_names)} frames, F/T sensors {list(self.ft_sensor_names)})")
 
 
-jax.tree_util.register_dataclass(Robot, data_fields=["mjx_model", "inertial_params"], meta_fields=["info"])
+jax.tree_util.register_dataclass(Robot, data_fields=["mjx_leaves", "inertial_params"], meta_fields=["info"])
 
 
 def inertial_parameters_from_mujoco(m: mujoco.MjModel) -> np.ndarray:
