@@ -53,6 +53,13 @@ def safe_normalize(x, fallback):
     return jnp.where(ok[..., None], x / n_safe[..., None], fallback), ok
 
 
-def cross2(a, b):
-    """z component of the cross product of two planar vectors (..., 2)."""
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+def expect_shape(name, x, shape):
+    """Raise :class:`wbc_jax.errors.ShapeError` unless ``x.shape`` matches ``shape`` (a tuple;
+    ``None`` matches any size). Shapes are static, so this costs nothing under ``jit``."""
+    from wbc_jax.errors import ShapeError
+
+    got = tuple(x.shape)
+    if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+        raise ShapeError(f"{name} must have shape {want}, got {got}")
+    return x

@@ -30,7 +30,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from wbc_jax.contacts._safe import as_float, safe_normalize, safe_sqrt
+from wbc_jax.contacts._safe import as_float, expect_shape, safe_normalize, safe_sqrt
 from wbc_jax.contacts.surfaces import ContactSurface, PointContact
 from wbc_jax.errors import ModelError, ShapeError
 from wbc_jax.spatial.rotation import skew
@@ -62,7 +62,7 @@ def friction_cone_margin(force, mu):
     guarded, so the gradient is finite at ``f_t = 0`` (a purely normal force).
     """
     f, mu = as_float(force), as_float(mu)
-    assert f.shape == (3,), f.shape
+    expect_shape("force", f, (3,))
     return mu * f[2] - safe_sqrt(f[0] * f[0] + f[1] * f[1])
 
 
@@ -100,7 +100,7 @@ def friction_pyramid_generators(mu, n_facets: int = 4, inscribed: bool = True):
 def friction_pyramid_margin(force, mu, n_facets: int = 4, inscribed: bool = True):
     """Margin () of the pyramid: ``-max_k (C f)_k`` (> 0 strictly inside). force: (3,)."""
     f = as_float(force)
-    assert f.shape == (3,), f.shape
+    expect_shape("force", f, (3,))
     return -jnp.max(friction_pyramid(mu, n_facets, inscribed) @ f)
 
 
@@ -109,7 +109,7 @@ def tangent_basis(normal):
     tangent plane. Smooth in ``normal`` away from the switch of helper axis; a zero normal
     gives the identity (finite gradients)."""
     nrm = as_float(normal)
-    assert nrm.shape == (3,), nrm.shape
+    expect_shape("normal", nrm, (3,))
     ez = jnp.array([0.0, 0.0, 1.0], nrm.dtype)
     n, _ = safe_normalize(nrm, ez)
     helper = jnp.where(jnp.abs(n[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], n.dtype), jnp.array([0.0, 1.0, 0.0], n.dtype))
@@ -156,7 +156,7 @@ def rectangle_wrench_cone(length, width, mu, centre=(0.0, 0.0), inscribed: bool 
     dtype = jnp.result_type(X, Y, m)
     X, Y, m = X.astype(dtype), Y.astype(dtype), m.astype(dtype)
     c = as_float(centre).astype(dtype)
-    assert c.shape == (2,), c.shape
+    expect_shape("centre", c, (2,))
     z, o = jnp.zeros((), dtype), jnp.ones((), dtype)
     rows = [
         [o, z, -m, z, z, z], [-o, z, -m, z, z, z],
@@ -185,7 +185,7 @@ def surface_wrench_cone(surface: ContactSurface, inscribed: bool = True, world: 
         raise ModelError(f"the closed-form contact-wrench cone needs a rectangular surface, got kind "
                          f"{surface.kind!r}; use wrench_cone_generators for a general polygon")
     v = surface.vertices
-    assert v.shape == (4, 2), v.shape
+    expect_shape("rectangle vertices", v, (4, 2))
     C = rectangle_wrench_cone(v[1, 0] - v[0, 0], v[2, 1] - v[1, 1], surface.mu, jnp.mean(v, axis=0), inscribed)
     if world:
         R = surface.rotation
@@ -201,7 +201,7 @@ def wrench_cone_generators(vertices, mu, n_facets: int = 4, inscribed: bool = Tr
     vertices: (k, 2).
     """
     v = as_float(vertices)
-    assert v.ndim == 2 and v.shape[1] == 2, v.shape
+    expect_shape("vertices", v, (None, 2))
     g = friction_pyramid_generators(mu, n_facets, inscribed).astype(v.dtype)  # (3, n)
     p = jnp.concatenate([v, jnp.zeros((v.shape[0], 1), v.dtype)], axis=1)  # (k, 3)
     f = jnp.broadcast_to(g.T[None], (v.shape[0], n_facets, 3))

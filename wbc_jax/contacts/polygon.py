@@ -21,7 +21,7 @@ import itertools
 import jax.numpy as jnp
 import numpy as np
 
-from wbc_jax.contacts._safe import as_float, cross2, safe_sqrt, tiny
+from wbc_jax.contacts._safe import as_float, expect_shape, safe_sqrt, tiny
 from wbc_jax.errors import ModelError, ShapeError
 
 __all__ = [
@@ -127,7 +127,7 @@ def polygon_halfplanes(vertices):
     A zero-length edge (impossible for a validated polygon) gets ``n = 0, b = 0``.
     """
     v = as_float(vertices)
-    assert v.shape[-1:] == (2,), v.shape
+    expect_shape("vertices", v, (None, 2))
     e = jnp.roll(v, -1, axis=-2) - v
     e2 = jnp.sum(e * e, axis=-1)
     ok = e2 > tiny(e2.dtype)
@@ -148,7 +148,8 @@ def polygon_signed_distance(vertices, point):
     vertices: (k, 2) counter-clockwise, convex. point: (2,).
     """
     v, p = as_float(vertices), as_float(point)
-    assert v.shape[-1:] == (2,) and p.shape == (2,), (v.shape, p.shape)
+    expect_shape("vertices", v, (None, 2))
+    expect_shape("point", p, (2,))
     n, b = polygon_halfplanes(v)
     d_line = b - n @ p  # (k,) distance to each edge line, positive on the inner side
     e = jnp.roll(v, -1, axis=-2) - v
@@ -187,7 +188,9 @@ def chebyshev_centre(vertices):
     vertices: (k, 2), k >= 3, counter-clockwise and strictly convex.
     """
     v = as_float(vertices)
-    assert v.ndim == 2 and v.shape[1] == 2 and v.shape[0] >= 3, v.shape
+    expect_shape("vertices", v, (None, 2))
+    if v.shape[0] < 3:
+        raise ShapeError(f"a polygon needs at least 3 vertices, got {v.shape[0]}")
     k = v.shape[0]
     n, b = polygon_halfplanes(v)
     edge_ok = jnp.sum(n * n, axis=-1) > 0.5  # a zero-length edge (n = 0) constrains nothing

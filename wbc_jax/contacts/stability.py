@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from wbc_jax.contacts._safe import as_float, safe_divide, safe_norm, safe_normalize
+from wbc_jax.contacts._safe import as_float, expect_shape, safe_divide, safe_norm, safe_normalize
 from wbc_jax.contacts.cones import friction_cone_margin, friction_pyramid_margin, tangent_basis
 from wbc_jax.contacts.polygon import polygon_signed_distance
 from wbc_jax.contacts.surfaces import ContactSurface, PointContact, wrench_world_to_surface
@@ -64,7 +64,7 @@ DEFAULT_EPS = 1e-9
 
 def _wrench(w):
     w = as_float(w)
-    assert w.shape == (6,), f"a wrench must have shape (6,), got {w.shape}"
+    expect_shape("wrench", w, (6,))
     return w[:3], w[3:]
 
 
@@ -209,7 +209,8 @@ def global_cop(wrenches_W, points_W, plane_point, plane_normal, eps=DEFAULT_EPS)
     Appendix B shows this point may lie in the support hull while each contact tips.
     """
     w, p = as_float(wrenches_W), as_float(points_W)
-    assert w.ndim == 2 and w.shape[1] == 6 and p.shape == (w.shape[0], 3), (w.shape, p.shape)
+    expect_shape("wrenches_W", w, (None, 6))
+    expect_shape("points_W", p, (w.shape[0], 3))
     p0 = as_float(plane_point)
     f, tau = w[:, :3], w[:, 3:]
     F = jnp.sum(f, axis=0)
@@ -225,7 +226,8 @@ def global_cop_surfaces(surfaces: ContactSurface, wrenches_S, eps=DEFAULT_EPS):
     ``(point, valid)``; see :func:`global_cop`."""
     w = as_float(wrenches_S)
     R = surfaces.rotation  # (m, 3, 3)
-    assert R.ndim == 3 and w.shape == (R.shape[0], 6), (R.shape, w.shape)
+    expect_shape("surfaces.rotation (stacked)", R, (None, 3, 3))
+    expect_shape("wrenches_S", w, (R.shape[0], 6))
     f_W = jnp.einsum("mij,mj->mi", R, w[:, :3])
     tau_W = jnp.einsum("mij,mj->mi", R, w[:, 3:])
     return global_cop(jnp.concatenate([f_W, tau_W], axis=1), surfaces.origin, surfaces.origin[0],
@@ -304,7 +306,7 @@ def point_contact_is_stable(contact: PointContact, force_W, *, n_facets=None, in
     pushes along the normal (``> eps``) and lies in the friction cone (exact, or the
     ``n_facets`` pyramid about the axes of :func:`wbc_jax.contacts.cones.tangent_basis`)."""
     fw = as_float(force_W)
-    assert fw.shape == (3,), fw.shape
+    expect_shape("force_W", fw, (3,))
     f = tangent_basis(contact.normal).T @ fw
     if n_facets is None:
         fmargin = friction_cone_margin(f, contact.mu)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from wbc_jax.contacts._safe import as_float, safe_normalize
+from wbc_jax.contacts._safe import as_float, expect_shape, safe_normalize
 from wbc_jax.contacts.polygon import validate_convex_polygon
 from wbc_jax.errors import ModelError, ShapeError, UnknownNameError
 
@@ -257,7 +257,8 @@ def shift_wrench(wrench, r):
     """The same wrench (6,) with its torque taken about a point displaced by ``r`` (3,):
     ``[f; tau - r x f]`` (eq. A2, A6). Axes unchanged."""
     w, r = as_float(wrench), as_float(r)
-    assert w.shape == (6,) and r.shape == (3,), (w.shape, r.shape)
+    expect_shape("wrench", w, (6,))
+    expect_shape("r", r, (3,))
     f, tau = w[:3], w[3:]
     return jnp.concatenate([f, tau - jnp.cross(r, f)])
 
@@ -267,7 +268,7 @@ def wrench_world_to_surface(surface: ContactSurface, wrench_W, reference_point_W
     wrench (6,) (world axes; torque about ``reference_point_W`` (3,), by default about the
     surface origin)."""
     w = as_float(wrench_W)
-    assert w.shape == (6,), w.shape
+    expect_shape("wrench_W", w, (6,))
     if reference_point_W is not None:
         w = shift_wrench(w, surface.origin - as_float(reference_point_W))
     R = surface.rotation
@@ -277,6 +278,6 @@ def wrench_world_to_surface(surface: ContactSurface, wrench_W, reference_point_W
 def wrench_surface_to_world(surface: ContactSurface, wrench_S):
     """World-axes wrench (6,), torque still about the surface origin, of ``S_w`` (6,)."""
     w = as_float(wrench_S)
-    assert w.shape == (6,), w.shape
+    expect_shape("wrench_S", w, (6,))
     R = surface.rotation
     return jnp.concatenate([R @ w[:3], R @ w[3:]])
