@@ -309,7 +309,7 @@ def make_sweep(params: CounterexampleParams = CounterexampleParams(), config: Si
 
     m = counterexample_model(params)
     mx = mjx.put_model(m)
-    d0 = mjx.forward(mx, mjx.make_data(mx))
+    d_init = mjx.make_data(mx)  # qpos = 0: both feet flat, touching the ground
     dt = float(m.opt.timestep)
     n_steps = int(round((config.settle_s + config.ramp_s + config.hold_s) / dt))
     feet = jnp.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("left_foot", "right_foot")])
@@ -324,6 +324,7 @@ def make_sweep(params: CounterexampleParams = CounterexampleParams(), config: Si
         return jnp.arctan2(R[:, 2, 0], R[:, 0, 0])
 
     def trial(tau):
+        d0 = mjx.forward(mx, d_init)  # traced: eager MJX would compile op by op
         pitch0 = pitch(d0)
 
         def step(d, k):
@@ -340,13 +341,13 @@ def make_sweep(params: CounterexampleParams = CounterexampleParams(), config: Si
     run = jax.jit(jax.vmap(trial))
 
     def sweep(taus):
-        taus = jnp.asarray(taus, d0.qpos.dtype)
+        taus = jnp.asarray(taus, d_init.qpos.dtype)
         if taus.ndim != 1:
             raise ShapeError(f"taus must be a 1-D batch, got shape {taus.shape}")
         p, g, fz = run(taus)
         return {"t": np.asarray(t), "pitch": np.asarray(p), "gcop": np.asarray(g), "fz": np.asarray(fz)}
 
-    sweep.n_steps, sweep.dt = n_steps, dt
+    sweep.n_steps, sweep.dt, sweep.dtype, sweep.jitted = n_steps, dt, str(d_init.qpos.dtype), run
     return sweep
 
 
@@ -401,9 +402,9 @@ def run_experiment(params: CounterexampleParams = CounterexampleParams(), config
     k_fit = np.polyfit([p.tau for p in piv], [p.qacc_r for p in piv], 1)[0] / 6.0
 
     t0 = time.perf_counter()
-    tau_sim, resolution, (c_taus, c_res), _ = simulated_bound(params, config, tau_static, n_taus)
+    tau_sim, resolution, (c_taus, c_res), (_, f_res) = simulated_bound(params, config, tau_static, n_taus)
     sim_s = time.perf_counter() - t0
-    gcop_sim = np.nanmax(np.abs(c_res["gcop"]))
+    gcop_sim = max(np.nanmax(np.abs(c_res["gcop"])), np.nanmax(np.abs(f_res["gcop"])))  # both sweeps, all t
     rot = np.max(np.abs(c_res["pitch"]), axis=1)  # (B, 2)
     above = c_taus > tau_sim
     inward = bool(np.all(c_res["pitch"][above, -1, 0] < 0) and np.all(c_res["pitch"][above, -1, 1] > 0))
@@ -421,6 +422,7 @@ def run_experiment(params: CounterexampleParams = CounterexampleParams(), config
         "gcop_static_tau_range": [float(taus_static[0]), float(taus_static[-1])],
         "gcop_simulated_tau_range": [float(c_taus[0]), float(c_taus[-1])],
         "support_hull_half_width_m": params.l + 0.5 * params.foot_width,
+        "gcop_inside_support_hull": bool(gcop_sim < params.l + 0.5 * params.foot_width),
         "foot_half_width_m": 0.5 * params.foot_width,
         "fri_slope_m_per_Nm": float(np.polyfit(taus_static, fri[:, 1], 1)[0]),
         "fri_vs_contact_cop_max_diff_m": float(np.max(np.abs(fri - cop))),
@@ -433,7 +435,7 @@ def run_experiment(params: CounterexampleParams = CounterexampleParams(), config
         "sim_horizon_s": config.settle_s + config.ramp_s + config.hold_s,
         "sim_config": dataclasses.asdict(config),
         "sim_n_taus": n_taus,
-        "sim_dtype": "float64",
+        "sim_dtype": make_sweep(params, config).dtype,
         "params": dataclasses.asdict(params),
         "total_mass_kg": params.total_mass,
         "static_compute_s": static_s,
@@ -441,7 +443,7 @@ def run_experiment(params: CounterexampleParams = CounterexampleParams(), config
     }
     series = {"taus_static": taus_static, "fri": fri, "gcop_static": gcop_static, "c_taus": c_taus, "c_res": c_res,
               "formula": formula, "tau_sim": tau_sim, "half_width": 0.5 * params.foot_width,
-              "threshold": config.tip_threshold_rad}
+              "threshold": config.tip_threshold_rad, "hull": params.l + 0.5 * params.foot_width}
     return metrics, series
 
 
@@ -475,7 +477,7 @@ def plot(series: dict, path: Path) -> bool:
     gc = np.nanmax(np.abs(res["gcop"]), axis=1)
     ax1b = ax[1].twinx()
     ax1b.plot(ct, gc, "k.", ms=3)
-    ax1b.set_ylabel("max |GCoP x| [m] (black dots)")
+    ax1b.set_ylabel(f"max |GCoP x| [m] (black dots; support hull +-{series['hull']:.3f} m)")
     ax[1].set(xlabel="tau / (m g l / 6)", title="simulation: foot rotation vs tau")
     ax[1].legend(fontsize=8, loc="upper left")
 
