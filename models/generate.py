@@ -58,7 +58,9 @@ def generate(name_or_path=icub.DEFAULT_ROBOT, *, floating_base: bool = True, loc
     if geoms is None:
         geoms, sites = icub.collision_geoms(urdf) if is_icub else ((), {})
     name = path.parent.name if path.name == "model.urdf" else path.stem
-    opts = MjcfOptions(floating_base=floating_base, locked_joints=locked, geoms=tuple(geoms), extra_sites=sites)
+    skins = icub.skin_volumes(geoms) if is_icub else ()
+    opts = MjcfOptions(floating_base=floating_base, locked_joints=locked, geoms=tuple(geoms), extra_sites=sites,
+                       skins=skins)
     root = build_mjcf(urdf, opts, model_name=name)
     # Put the robot on the ground: lowest collision point at z = 0 in the zero (or home) posture.
     home = {k: v for k, v in ICUB_HOME.items() if k not in locked} if is_icub else {}

@@ -9,7 +9,9 @@ Collision primitives (all the MJX contact model sees):
   site ``l_sole_contact``/``r_sole_contact`` is added on the bottom face, below the sole
   frame origin, with the sole frame's axes: that is the frame of the contact surface;
 * **forearms and hands**: one capsule each, along the longest axis of the mesh's bounding
-  box, radius half the larger of the two other extents.
+  box, radius half the larger of the two other extents;
+* **forearm skin**: a touch sensor ``l_forearm_skin``/``r_forearm_skin`` on a capsule 5 mm
+  larger than the forearm's, the simulated contact flag of the iCub's tactile skin.
 
 Where a mesh cannot be found (a URDF copied without its meshes) the URDF's own box
 collision of the foot, or a nominal capsule, is used and a warning is not needed: the
@@ -34,6 +36,7 @@ FT_JOINTS = ("l_leg_ft_sensor", "r_leg_ft_sensor", "l_foot_ft_sensor", "r_foot_f
 SOLE_FRAMES = {"l_foot": "l_sole", "r_foot": "r_sole"}
 CAPSULE_LINKS = ("l_forearm", "r_forearm", "l_hand", "r_hand")
 SOLE_THICKNESS = 0.01
+SKIN_MARGIN = 0.005
 # Joint-group names accepted by ``locked_joints`` (e.g. ``locked_joints=("neck", "wrists")``).
 JOINT_GROUPS = {
     "torso": ("torso_pitch", "torso_roll", "torso_yaw"),
@@ -135,6 +138,12 @@ def collision_geoms(urdf: UrdfRobot) -> tuple[tuple[GeomSpec, ...], dict]:
         b[ax] += half_len
         geoms.append(GeomSpec(link, "capsule", (r,), fromto=(*a, *b), name=f"{link}_capsule"))
     return tuple(geoms), sites
+
+
+def skin_volumes(geoms) -> tuple[GeomSpec, ...]:
+    """Touch-sensor volumes of the forearm skin: the forearm capsules grown by 5 mm."""
+    return tuple(GeomSpec(g.link, "capsule", (g.size[0] + SKIN_MARGIN,), fromto=g.fromto, name=f"{g.link}_skin")
+                 for g in geoms if g.link in ("l_forearm", "r_forearm") and g.type == "capsule")
 
 
 def expand_locked(locked) -> dict:

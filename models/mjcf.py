@@ -25,6 +25,8 @@ What the generator does, and why:
   the wrench exerted by the parent side on the child side).
 * **Collision geometry** is whatever primitive ``geoms`` the caller passes (see
   :mod:`models.icub`); all robot geoms collide with the environment and never with each other.
+* **Skin**: each ``skins`` capsule becomes a site and a MuJoCo ``touch`` sensor of the same
+  name (the sum of normal contact forces inside it): the contact flag of the iCub's skin.
 * **One torque actuator** (``<motor>``, gear 1, limited to the URDF effort) per movable joint.
 """
 
@@ -65,6 +67,7 @@ class MjcfOptions:
     split_joints: tuple[str, ...] = ()
     geoms: tuple[GeomSpec, ...] = ()
     extra_sites: dict = dataclasses.field(default_factory=dict)  # {name: (link, (x, y, z) in link)}
+    skins: tuple[GeomSpec, ...] = ()  # capsule volumes -> a site and a MuJoCo touch sensor each
     timestep: float = 0.001
     integrator: str = "implicitfast"
     root_height: float = 0.0
@@ -202,6 +205,11 @@ def build_mjcf(urdf: UrdfRobot, options: MjcfOptions = MjcfOptions(), model_name
             ET.SubElement(el, "geom", **attrs)
         for link, T in b.links:
             ET.SubElement(el, "site", name=link, pos=_fmt(T.p), quat=_fmt(T.quat))
+            for sk in options.skins:
+                if sk.link == link:
+                    a, bpt = T.apply(np.asarray(sk.fromto[:3])), T.apply(np.asarray(sk.fromto[3:]))
+                    ET.SubElement(el, "site", name=sk.name, type="capsule", size=_fmt(sk.size),
+                                  fromto=_fmt(np.concatenate([a, bpt])))
             for sname, (slink, spos) in options.extra_sites.items():
                 if slink == link:
                     Ts = T @ Transform(np.eye(3), np.asarray(spos, float))
@@ -224,6 +232,8 @@ def build_mjcf(urdf: UrdfRobot, options: MjcfOptions = MjcfOptions(), model_name
                       data=f"joint={s.joint} parent={owner[j.parent][0]} child={j.child} "
                            f"frame={s.frame} direction={s.measure_direction}")
 
+    for sk in options.skins:
+        ET.SubElement(sensor, "touch", name=sk.name, site=sk.name)
     act = ET.SubElement(mj, "actuator")
     for b in bodies.values():
         if b.joint is not None:
