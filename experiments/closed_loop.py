@@ -38,6 +38,7 @@ from wbc_jax.dynamics import controller_quantities, total_mass
 from wbc_jax.estimation import ft_from_mujoco
 
 FEET = ("l_sole_contact", "r_sole_contact")
+ARM_FRAMES = ("l_hand", "r_hand")  # the arm contacts of the four-contact experiment (palms on the table)
 SIDES = ("l", "r")
 
 
@@ -50,6 +51,7 @@ class LoopConfig:
     control_dt: float = 0.01
     t_switch: float = 0.0  # S1 -> S2 (the plant starts standing: no need to wait)
     settle: float = 1.0  # CoM reference starts moving after this time
+    arms: bool = False  # the four-contact task set (forearm contacts on a table)
 
     @property
     def substeps(self) -> int:
@@ -73,6 +75,10 @@ class ControllerParams:
     com_axis: jax.Array  # (3,) unit vector (world)
     foot_weights: jax.Array  # (12,) diagonal of W for the two feet, [force; torque] in sole axes
     ft_noise: jax.Array  # (6,) std of the F/T noise [N, Nm]
+    q_des_end: jax.Array  # (n,) posture reference at the end of the posture ramp
+    posture_ramp: jax.Array  # (2,) start time and duration (s) of the smooth ramp q_des -> q_des_end
+    arm_force: jax.Array  # () regulated normal force f_d of each arm contact (N)
+    arm_weights: jax.Array  # (12,) diagonal of W for the two arm contacts, world axes
 
 
 jax.tree_util.register_dataclass(ControllerParams, data_fields=[f.name for f in dataclasses.fields(ControllerParams)],
@@ -90,7 +96,8 @@ def default_params(robot, q_des, dtype=jnp.float64, com_omega=8.0, **overrides) 
              momentum=MOM.MomentumGains.create(kp_com=mass * com_omega ** 2,
                                                kd_momentum=np.array([2 * com_omega] * 3 + [10.0] * 3), dtype=dtype),
              com_amplitude=c(0.02), com_frequency=c(0.15), com_axis=c([0.0, 1.0, 0.0]),
-             foot_weights=c([1.0, 1.0, 1.0, 10.0, 10.0, 10.0] * 2), ft_noise=c(np.zeros(6)))
+             foot_weights=c([1.0, 1.0, 1.0, 10.0, 10.0, 10.0] * 2), ft_noise=c(np.zeros(6)), q_des_end=c(q_des),
+             posture_ramp=c([0.5, 2.0]), arm_force=c(10.0), arm_weights=c([1.0, 1.0, 1.0, 100.0, 100.0, 100.0] * 2))
     p.update(overrides)
     return ControllerParams(**p)
 
@@ -107,7 +114,8 @@ class Plant:
     mjx_model: object
     mj_model: object
     foot_geoms: tuple  # geom ids of the two sole boxes
-    skin_adr: tuple  # sensordata address of the two skin touch sensors (l, r)
+    arm_geoms: tuple  # per arm (l, r): geom ids of the forearm and hand capsules
+    skin_adr: tuple  # per arm (l, r): sensordata addresses of its skin touch sensors (forearm, hand)
     floor_geom: int
     sole_sites: tuple  # site ids of l_sole_contact, r_sole_contact
 
@@ -115,28 +123,47 @@ class Plant:
 def make_plant(mj_model) -> Plant:
     gid = lambda n: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
     sid = lambda n: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SENSOR, n)  # noqa: E731
-    skin = tuple(int(mj_model.sensor_adr[sid(f"{s}_forearm_skin")]) if sid(f"{s}_forearm_skin") >= 0 else -1
-                 for s in SIDES)
+    skin = tuple(tuple(int(mj_model.sensor_adr[sid(f"{s}_{part}_skin")]) for part in ("forearm", "hand")
+                       if sid(f"{s}_{part}_skin") >= 0) for s in SIDES)
     sites = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f) for f in FEET)
-    return Plant(mjx.put_model(mj_model), mj_model, (gid("l_sole_box"), gid("r_sole_box")), skin, gid("floor"),
-                 np.asarray(sites))
+    arms = tuple((gid(f"{s}_forearm_capsule"), gid(f"{s}_hand_capsule")) for s in SIDES)
+    return Plant(mjx.put_model(mj_model), mj_model, (gid("l_sole_box"), gid("r_sole_box")), arms, skin,
+                 gid("floor"), np.asarray(sites))
 
 
-def foot_contact_wrenches(plant: Plant, d):
-    """True contact wrenches on the two soles (2, 6), ``[force; torque about the world origin]``."""
+def contact_wrenches(plant: Plant, d, groups):
+    """True contact wrenches (len(groups), 6) on groups of robot geoms, ``[force; torque about the
+    world origin]``, from the plant's contact forces (ground truth for the metrics only)."""
     m = plant.mjx_model
     con = d._impl.contact
     n = con.geom1.shape[0]
+    forces = [mjx._src.support.contact_force(m, d, i, to_world_frame=True)[:3] for i in range(n)]
     out = []
-    for g in plant.foot_geoms:
+    for group in groups:
         total = jnp.zeros(6, d.qpos.dtype)
         for i in range(n):
-            f = mjx._src.support.contact_force(m, d, i, to_world_frame=True)
-            sgn = jnp.where(con.geom2[i] == g, 1.0, jnp.where(con.geom1[i] == g, -1.0, 0.0))  # force on geom2
-            fw = sgn * f[:3]
+            on2 = jnp.any(jnp.stack([con.geom2[i] == g for g in group]))
+            on1 = jnp.any(jnp.stack([con.geom1[i] == g for g in group]))
+            fw = jnp.where(on2, 1.0, jnp.where(on1, -1.0, 0.0)) * forces[i]  # MuJoCo: force on geom2
             total = total + jnp.concatenate([fw, jnp.cross(con.pos[i], fw)])
         out.append(total)
     return jnp.stack(out)
+
+
+SKIN_THRESHOLD_N = 0.1
+
+
+def skin_flags(plant: Plant, d):
+    """(2,) bool: contact sensed on the left / right arm (forearm or hand).
+
+    The skin of the simulated iCub is its contact data: an arm is in contact when the normal
+    force on its forearm and hand geoms exceeds ``SKIN_THRESHOLD_N``. (The generated models
+    also carry MuJoCo ``touch`` sensors on those volumes; MJX 3.17 reports zero for them on
+    capsule sites in this model, while MuJoCo C reports the forces, so the contact data are
+    used.)
+    """
+    w = contact_wrenches(plant, d, plant.arm_geoms)
+    return jnp.linalg.norm(w[:, :3], axis=-1) > SKIN_THRESHOLD_N
 
 
 def sense(robot, plant: Plant, d, key, noise_std):
@@ -144,7 +171,7 @@ def sense(robot, plant: Plant, d, key, noise_std):
     state = RobotState.from_mujoco(robot, qpos, qvel)
     ft = ft_from_mujoco(robot, d)
     ft = ft + noise_std * jax.random.normal(key, ft.shape, ft.dtype)
-    skin = jnp.stack([d.sensordata[a] > 0.0 if a >= 0 else jnp.array(False) for a in plant.skin_adr])
+    skin = skin_flags(plant, d)
     return state, ft, skin
 
 
@@ -159,41 +186,78 @@ def _point(J, Jdnu, nu, rot, offset_local):
     return Jp, jnp.concatenate([a, Jdnu[3:]]), r
 
 
-def control(robot, sole_centres, params: ControllerParams, cfg: LoopConfig, state, t, fsm_state, com0):
-    """One controller step: joint torques (n,), next FSM state, and a log dict."""
-    q = controller_quantities(robot, state, FEET)
+def _smoothstep(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x), 6 * x * (1 - x)
+
+
+def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: LoopConfig, state, t, fsm_state, com0,
+            skin):
+    """One controller step: joint torques (n,), next FSM state, and a log dict.
+
+    Contacts, in this order: left sole, right sole (wrenches in sole axes at the centre of the
+    largest inscribed circle), left arm, right arm (wrenches in world axes at a nominal point
+    under each hand, used when ``cfg.arms``; the skin flag of an arm is its forearm or hand
+    touch sensor). The arm contacts carry the equality
+    constraints "normal force = f_d, torque = 0" of §4.4 in the distribution.
+    """
+    arm_frames = ARM_FRAMES if cfg.arms else ()
+    q = controller_quantities(robot, state, FEET + arm_frames)
     mass = total_mass(robot)
-    fsm_state = FSM.fsm_step(fsm_state, t, cfg.t_switch, jnp.array(False), jnp.array(False))
+    fsm_state = FSM.fsm_step(fsm_state, t, cfg.t_switch, skin[1], skin[0])
+    act = FSM.active_tasks(fsm_state)
     tm = jnp.maximum(t - cfg.settle, 0.0)
     xd, xd_dot, xd_ddot = MOM.com_sinusoid(tm, com0, params.com_amplitude, params.com_frequency, params.com_axis)
     hdot_star = MOM.momentum_rate_reference(mass, q["com"], q["momentum"], xd, xd_dot, xd_ddot, params.momentum)
     nu = state.generalized_velocity()
+    dtype = q["com"].dtype
     points, rots, Jc, Jdnu = [], [], [], []
     for f, c in zip(FEET, sole_centres):
         pos, rot = q["pose"][f]
         J, a, r = _point(q["J"][f], q["Jdot_nu"][f], nu, rot, c)
         points.append(pos + r), rots.append(rot), Jc.append(J), Jdnu.append(a)
+    for f, c in zip(arm_frames, arm_points):
+        pos, rot = q["pose"][f]
+        J, a, r = _point(q["J"][f], q["Jdot_nu"][f], nu, rot, c)
+        points.append(pos + r), rots.append(jnp.eye(3, dtype=dtype)), Jc.append(J), Jdnu.append(a)
     points, rots = jnp.stack(points), jnp.stack(rots)
+    nc = len(points)
+    feet_on = act.feet | (fsm_state == FSM.S1)  # standing from the start: the feet are always contacts
+    active = jnp.stack([feet_on, feet_on] + ([act.left_arm, act.right_arm] if cfg.arms else []))
     C = DIST.centroidal_wrench_map(q["com"], points, rots)
-    g = jnp.asarray(robot.mjx_model.opt.gravity, q["com"].dtype)
+    g = jnp.asarray(robot.mjx_model.opt.gravity, dtype)
     f_grav = jnp.concatenate([mass * g, jnp.zeros(3, g.dtype)])
-    active = jnp.array([True, True])
-    dist = DIST.distribute_forces(C, hdot_star, f_grav, params.foot_weights, jnp.zeros(12, g.dtype), active)
-    f_local = dist.f.reshape(2, 6)
+    weights = jnp.concatenate([params.foot_weights] + ([params.arm_weights] if cfg.arms else []))
+    equality = None
+    if cfg.arms:
+        E = np.zeros((8, 6 * nc))
+        for k in range(2):  # arm k: normal (world z) force and the three torques
+            for row, col in enumerate((2, 3, 4, 5)):
+                E[4 * k + row, 6 * (2 + k) + col] = 1.0
+        e = jnp.concatenate([jnp.stack([params.arm_force, 0.0, 0.0, 0.0])] * 2).astype(dtype)
+        eq_active = jnp.concatenate([jnp.full(4, act.left_arm), jnp.full(4, act.right_arm)])
+        equality = (jnp.asarray(E, dtype), e, eq_active)
+    dist = DIST.distribute_forces(C, hdot_star, f_grav, weights, jnp.zeros(6 * nc, dtype), active, equality)
+    f_local = dist.f.reshape(nc, 6)
     f_world = jnp.concatenate([jnp.einsum("kij,kj->ki", rots, f_local[:, :3]),
                                jnp.einsum("kij,kj->ki", rots, f_local[:, 3:])], -1).reshape(-1)
     n = robot.n_joints
-    qerr = state.joint_positions - params.q_des
-    qdd_star = -params.posture_kd * state.joint_velocities - params.posture_kp * qerr
-    Jq = jnp.concatenate([jnp.zeros((n, 6), g.dtype), jnp.eye(n, dtype=g.dtype)], 1)
+    s_ramp, ds = _smoothstep((t - params.posture_ramp[0]) / params.posture_ramp[1])
+    dq = params.q_des_end - params.q_des
+    q_des = params.q_des + s_ramp * dq
+    qd_des = ds / params.posture_ramp[1] * dq * ((t >= params.posture_ramp[0]) & (s_ramp < 1.0))
+    qerr = state.joint_positions - q_des
+    qdd_star = -params.posture_kd * (state.joint_velocities - qd_des) - params.posture_kp * qerr
+    Jq = jnp.concatenate([jnp.zeros((n, 6), dtype), jnp.eye(n, dtype=dtype)], 1)
     res = TSID.prioritized_tsid(q["M"], q["h"], jnp.concatenate(Jc, 0), jnp.concatenate(Jdnu), f_world,
                                 [(Jq, qdd_star)], active, n)
-    log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok, f_star=f_world.reshape(2, 6))
+    log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok,
+               f_star=f_world.reshape(nc, 6))
     return res.tau, fsm_state, log
 
 
 def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos0, key,
-            actuation: Callable = ideal_actuation, sole_centres=None):
+            actuation: Callable = ideal_actuation, sole_centres=None, arm_points=None):
     """Simulate ``cfg.duration`` seconds; returns per-control-step logs (arrays, time first)."""
     m = plant.mjx_model
     d0 = mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype))
@@ -201,6 +265,8 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
     com0 = controller_quantities(robot, state0, ())["com"]
     sole_centres = jnp.asarray(sole_centres if sole_centres is not None else np.zeros((2, 3)), com0.dtype)
+    arm_points = jnp.asarray(arm_points if arm_points is not None else np.zeros((2, 3)), com0.dtype)
+    groups = [(g,) for g in plant.foot_geoms] + (list(plant.arm_geoms) if cfg.arms else [])
 
     def plant_step(d, tau):
         d = d.replace(ctrl=actuation(m, tau, d.qvel))
@@ -211,11 +277,11 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         key, sub = jax.random.split(key)
         t = k * cfg.control_dt
         state, ft, skin = sense(robot, plant, d, sub, params.ft_noise)
-        tau, fsm_state, log = control(robot, sole_centres, params, cfg, state, t, fsm_state, com0)
-        tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)
+        tau, fsm_state, log = control(robot, sole_centres, arm_points, params, cfg, state, t, fsm_state, com0, skin)
+        tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)  # never NaN to the plant
         d, _ = jax.lax.scan(lambda dd, _: plant_step(dd, tau), d, None, length=cfg.substeps)
-        wf = foot_contact_wrenches(plant, d)
-        log.update(t=t, tau=tau, foot_wrench_world=wf, base_height=d.qpos[2], skin=skin,
+        wc = contact_wrenches(plant, d, groups)
+        log.update(t=t, tau=tau, foot_wrench_world=wc[:2], arm_wrench_world=wc[2:], base_height=d.qpos[2], skin=skin,
                    sole_pos=d.site_xpos[plant.sole_sites], sole_rot=d.site_xmat[plant.sole_sites])
         return (d, fsm_state, key), log
 

@@ -139,7 +139,7 @@ def _add_scene(root: ET.Element, scene: str, m: mujoco.MjModel, qpos, is_icub: b
             lows.append(ends[:, 2].min() - r)
             xs.append(ends @ forward)
         top = min(lows) - 0.005  # just below the forearms: contact is made by lowering them
-        near = min(min(x) for x in xs)
+        near = min(min(x) for x in xs) - 0.04  # the whole forearm is above the table
         depth, width = 0.3, 0.8
         centre = forward * (near + depth / 2) + np.array([0, 0, top / 2])
         yaw = np.arctan2(forward[1], forward[0])

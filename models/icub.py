@@ -10,8 +10,9 @@ Collision primitives (all the MJX contact model sees):
   frame origin, with the sole frame's axes: that is the frame of the contact surface;
 * **forearms and hands**: one capsule each, along the longest axis of the mesh's bounding
   box, radius half the larger of the two other extents;
-* **forearm skin**: a touch sensor ``l_forearm_skin``/``r_forearm_skin`` on a capsule 5 mm
-  larger than the forearm's, the simulated contact flag of the iCub's tactile skin.
+* **forearm and hand skin**: touch sensors ``{l,r}_forearm_skin`` and ``{l,r}_hand_skin`` on
+  capsules 5 mm larger than the forearm's and hand's, the simulated contact flags of the
+  iCub's tactile skin.
 
 Where a mesh cannot be found (a URDF copied without its meshes) the URDF's own box
 collision of the foot, or a nominal capsule, is used and a warning is not needed: the
@@ -141,9 +142,9 @@ def collision_geoms(urdf: UrdfRobot) -> tuple[tuple[GeomSpec, ...], dict]:
 
 
 def skin_volumes(geoms) -> tuple[GeomSpec, ...]:
-    """Touch-sensor volumes of the forearm skin: the forearm capsules grown by 5 mm."""
+    """Touch-sensor volumes of the forearm and hand skin: their capsules grown by 5 mm."""
     return tuple(GeomSpec(g.link, "capsule", (g.size[0] + SKIN_MARGIN,), fromto=g.fromto, name=f"{g.link}_skin")
-                 for g in geoms if g.link in ("l_forearm", "r_forearm") and g.type == "capsule")
+                 for g in geoms if g.link in CAPSULE_LINKS and g.type == "capsule")
 
 
 def expand_locked(locked) -> dict:

@@ -1,0 +1,175 @@
+"""Paper §4.4, second experiment: four non-coplanar contacts (both feet and both forearms).
+
+    python -m experiments.four_contacts --out DIR [--duration 8] [--arm-force 10] [--mass-error 0.0]
+
+The CoM reference is held at its initial position; the posture reference ramps (from
+0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.12 rad, which
+lowers the arms onto the table in front of the robot (the hands touch first). The skin
+(MuJoCo touch sensors on the forearms and hands) drives the FSM S2 -> S3/S4 -> S5; in S3-S5 the arm contacts join the force
+distribution with the equality constraints "normal force = f_d, torque = 0" and become rigid
+contacts of the TSID. Writes ``DIR/metrics.json`` and ``DIR/four_contacts.png`` (analogues of
+Figures 9 and 10).
+
+Metrics, besides those of :mod:`experiments.double_support`: ``fsm_states_visited`` (in
+order), ``arm_force_rel_error`` (worst ``|f_n - f_d| / f_d`` over both arms from 1 s after
+each arm's first contact to the end, plant contact forces), ``feet_cop_shift_m`` (largest
+displacement of either foot's mean CoP between the 0.5 s before the first arm contact and the
+last 0.5 s), ``arm_force_N`` (mean normal force of each arm over its regulated window),
+``contact_times_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from experiments.double_support import foot_cops, polygon_margin, sole_polygons
+
+ELBOW_DELTA = -0.12
+
+
+def arm_points(robot, qpos):
+    """Nominal arm contact points: the lowest point of each hand capsule in the target
+    posture, in the hand link frame."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(m, d)
+    out = []
+    for side in ("l", "r"):
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{side}_hand_capsule")
+        s = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}_hand")
+        R = d.geom_xmat[g].reshape(3, 3)
+        r, hl = m.geom_size[g][:2]
+        ends = d.geom_xpos[g] + np.array([[0, 0, -hl], [0, 0, hl]]) @ R.T
+        low = ends[np.argmin(ends[:, 2])] - np.array([0, 0, r])
+        Rs, ps = d.site_xmat[s].reshape(3, 3), d.site_xpos[s]
+        out.append(Rs.T @ (low - ps))
+    return np.asarray(out)
+
+
+def run(args):
+    jax.config.update("jax_enable_x64", True)
+    import wbc_jax
+    from experiments.closed_loop import LoopConfig, default_params, make_plant, rollout
+    from wbc_jax.control import fsm as FSM
+
+    dtype = jnp.float64
+    robot = wbc_jax.load_robot(args.robot, scene="table")
+    plant = make_plant(robot.mj_model)
+    if args.mass_error:
+        robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + args.mass_error))
+    polys, centres = sole_polygons(robot)
+    qpos0 = robot.mj_model.key_qpos[0]
+    q_home = qpos0[7:].copy()
+    q_end = q_home.copy()
+    for side in ("l", "r"):
+        q_end[robot.joint_index(f"{side}_elbow")] += ELBOW_DELTA
+    q_target = qpos0.copy()
+    q_target[7:] = q_end
+    pts = arm_points(robot, q_target)
+    cfg = LoopConfig(duration=args.duration, arms=True, settle=1e9)  # CoM held
+    params = default_params(robot, q_home, dtype=dtype, q_des_end=jnp.asarray(q_end, dtype),
+                            arm_force=jnp.asarray(args.arm_force, dtype),
+                            ft_noise=jnp.full(6, args.ft_noise, dtype))
+    fn = jax.jit(lambda key: rollout(robot, plant, params, cfg, qpos0, key, sole_centres=centres, arm_points=pts))
+    key = jax.random.PRNGKey(0)
+    t0 = time.perf_counter()
+    compiled = fn.lower(key).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    logs = jax.block_until_ready(compiled(key))
+    t_run = time.perf_counter() - t0
+    logs = jax.tree_util.tree_map(np.asarray, logs)
+    t = logs["t"]
+    fsm = logs["fsm"]
+    visited = [int(fsm[0])] + [int(s) for a, s in zip(fsm[:-1], fsm[1:]) if s != a]
+    A = logs["arm_wrench_world"]  # (T, 2, 6)
+    fn_arm = A[..., 2]
+    active = {"l": np.isin(fsm, [FSM.S4, FSM.S5]), "r": np.isin(fsm, [FSM.S3, FSM.S5])}
+    rel_err, mean_f, t_contact = [], {}, {}
+    for k, side in enumerate(("l", "r")):
+        on = np.nonzero(active[side])[0]
+        if len(on) == 0:
+            rel_err.append(float("inf"))
+            continue
+        t_contact[side] = float(t[on[0]])
+        win = t >= t[on[0]] + 1.0
+        if win.any():
+            rel_err.append(float(np.max(np.abs(fn_arm[win, k] - args.arm_force)) / args.arm_force))
+            mean_f[side] = float(np.mean(fn_arm[win, k]))
+    cop, fn_, viol = foot_cops(logs)
+    margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
+    first = min(t_contact.values()) if t_contact else t[-1]
+    before = (t >= first - 0.5) & (t < first)
+    after = t >= t[-1] - 0.5
+    shift = float(np.max(np.linalg.norm(cop[before].mean(0) - cop[after].mean(0), axis=-1))) if before.any() else None
+    err = logs["com"] - logs["com_des"]
+    metrics = dict(
+        fsm_states_visited=visited, contact_times_s=t_contact, arm_force_rel_error=float(max(rel_err)),
+        arm_force_N=mean_f, arm_force_desired_N=args.arm_force, feet_cop_shift_m=shift,
+        com_rms_error_m=np.sqrt(np.mean(err ** 2, axis=0)).tolist(), min_cop_margin_m=float(margins.min()),
+        max_friction_cone_violation=float(max(0.0, viol.max())), fell=bool(logs["base_height"].min() <
+                                                                            logs["base_height"][0] - 0.1),
+        control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, duration_s=cfg.duration,
+        compile_s=t_compile, run_s=t_run, sim_seconds_per_wall_second=cfg.duration / t_run,
+        tsid_ok_fraction=float(np.mean(logs["tsid_ok"])), mass_error=args.mass_error, ft_noise=args.ft_noise,
+        device=jax.devices()[0].device_kind, jax=jax.__version__,
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    _plot(out / "four_contacts.png", t, fn_arm, args.arm_force, cop, polys, fsm)
+    print(json.dumps(metrics, indent=2))
+    return metrics
+
+
+def _plot(path, t, fn_arm, fd, cop, polys, fsm):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: skipped the plot")
+        return
+    fig, ax = plt.subplots(1, 3, figsize=(16, 4.5))
+    ax[0].plot(t, fn_arm[:, 0], label="left arm f_n")
+    ax[0].plot(t, fn_arm[:, 1], label="right arm f_n")
+    ax[0].axhline(fd, ls="--", c="k", lw=0.8, label="f_d")
+    ax[0].set(xlabel="t [s]", ylabel="[N]", title="arm contact forces (cf. Fig. 9)")
+    ax[0].legend(fontsize=7)
+    ax[1].plot(t, fsm)
+    ax[1].set(xlabel="t [s]", ylabel="state", title="FSM state (1..5 = S1..S5)")
+    for k, name in enumerate(("left", "right")):
+        v = np.vstack([polys[k], polys[k][:1]])
+        off = 0.12 if k == 0 else -0.12
+        ax[2].plot(v[:, 0], v[:, 1] + off, "k-")
+        ax[2].plot(cop[:, k, 0], cop[:, k, 1] + off, ".", ms=2, label=f"{name} CoP")
+    ax[2].set(aspect="equal", xlabel="sole x [m]", ylabel="sole y (offset) [m]", title="feet CoP (cf. Fig. 10)")
+    ax[2].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="results/four_contacts")
+    ap.add_argument("--robot", default="iCubGazeboV2_5")
+    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--arm-force", type=float, default=10.0, help="regulated normal force f_d of each arm (N)")
+    ap.add_argument("--mass-error", type=float, default=0.0)
+    ap.add_argument("--ft-noise", type=float, default=0.0)
+    return run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()
