@@ -130,8 +130,12 @@ def main(argv=None):
         row = dict(batch=n, bundle_compile_s=c_b, bundle_run_s=t_b, bundle_samples_per_s=n / t_b)
         if not args.no_peer:
             qpos, qvel = jax.vmap(lambda x: x.to_mujoco(robot))(st)
-            c_f, t_f, _ = _time(peer, (mx, qpos, qvel), repeats)
-            row.update(forward_compile_s=c_f, forward_run_s=t_f, forward_samples_per_s=n / t_f, ratio=t_f / t_b)
+            try:
+                c_f, t_f, _ = _time(peer, (mx, qpos, qvel), repeats)
+                row.update(forward_compile_s=c_f, forward_run_s=t_f, forward_samples_per_s=n / t_f, ratio=t_f / t_b)
+            except Exception as e:  # e.g. an XLA compiler failure of the peer at this batch size
+                row.update(forward_error=str(e).splitlines()[0][:300])
+                print(f"mjx.forward failed at batch {n}: {row['forward_error']}")
         if bw:
             row["roofline_fraction"] = (n / t_b) * bytes_per_sample / bw
         rows.append(row)

@@ -8,6 +8,7 @@ friction loss and armature are excluded (they are plant properties).
 from __future__ import annotations
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 from mujoco import mjx
 
@@ -16,9 +17,22 @@ from wbc_jax.errors import ShapeError
 
 
 def _mass_matrix(robot, st: S.Stages):
-    m = robot.mjx_model
-    d = mjx.crb(m, st.d)
-    M = mjx.full_m(m, d) - jnp.diag(m.dof_armature.astype(st.qvel.dtype))
+    """Composite-rigid-body mass matrix from MJX's ``cinert``/``cdof``.
+
+    Same algorithm as MJX's ``crb`` + ``make_m``, with the composite inertias summed by a
+    static descendant matrix instead of a reverse tree scan (whose scatter-add trips an XLA
+    GPU layout check under ``vmap`` in jax 0.11), and without armature.
+    """
+    info = robot.info
+    dtype = st.qvel.dtype
+    crb = jnp.asarray(info.descendants, dtype) @ st.d._impl.cinert  # (nbody, 10)
+    dof_body = info.mj_model.dof_bodyid
+    cdof = st.d.cdof
+    F = jax.vmap(S.inert_mul)(crb[dof_body], cdof)  # (nv, 6)
+    Mc = F @ cdof.T  # Mc[i, j] = cdof_j^T I_c(b(i)) cdof_i
+    lower = jnp.asarray(np.tril(info.dof_ancestors[dof_body]), dtype)  # j supports body(i), j <= i
+    L = Mc * lower
+    M = L + L.T - jnp.diag(jnp.diag(L))
     if robot.floating_base:
         M = S.to_mixed_cols(st.R_base, S.to_mixed_rows(st.R_base, M))
     return M

@@ -114,11 +114,17 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
                 anc[b, k] = 1.0
             x = m.body_parentid[x]
 
+    desc = np.zeros((m.nbody, m.nbody))
+    for i in range(1, m.nbody):
+        x = i
+        while x > 0:
+            desc[x, i] = 1.0
+            x = m.body_parentid[x]
     info = RobotInfo(
         name=name, source=source, mj_model=m, floating_base=floating, joint_names=tuple(joint_names),
         body_names=body_names, frame_names=tuple(names), frame_body=np.asarray(fbody, dtype=np.int32),
         frame_pos=np.asarray(fpos, dtype=float).reshape(-1, 3), frame_rot=np.asarray(frot, dtype=float).reshape(-1, 3, 3),
-        ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1,
+        ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1, descendants=desc,
     )
     mx = mjx.put_model(m, impl="jax")
     return Robot.create(mx, jnp.asarray(inertial_parameters_from_mujoco(m)), info)

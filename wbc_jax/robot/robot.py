@@ -80,6 +80,7 @@ class RobotInfo:
     ft_sensors: tuple
     dof_ancestors: np.ndarray  # (nbody, nv) 1 where dof k moves body i
     root_body: int
+    descendants: np.ndarray = None  # (nbody, nbody) D[b, i] = 1 if body i is b or below b
     mjx_treedef: Any = None  # tree structure of the MJX model (its static part)
 
     def frame_id(self, name: str) -> int:
