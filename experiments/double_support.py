@@ -147,15 +147,21 @@ def _plot(path, t, logs, cop, polys):
     ax[1].plot(t, logs["com"][:, 0] - logs["com"][0, 0] + logs["com"][0, 1], label="CoM x (shifted)")
     ax[1].set(xlabel="t [s]", ylabel="[m]", title="CoM (cf. Fig. 7 bottom)")
     ax[1].legend(fontsize=7)
-    for k, name in enumerate(("left", "right")):
-        v = np.vstack([polys[k], polys[k][:1]])
-        ax[2].plot(v[:, 0], v[:, 1] + (0.12 if k == 0 else -0.12), "k-")
-        ax[2].plot(cop[:, k, 0], cop[:, k, 1] + (0.12 if k == 0 else -0.12), ".", ms=2, label=f"{name} CoP")
-    ax[2].set(aspect="equal", xlabel="sole x [m]", ylabel="sole y (offset) [m]", title="feet CoP (cf. Fig. 8)")
-    ax[2].legend(fontsize=7)
+    plot_feet_cop(ax[2], cop, polys, "feet CoP (cf. Fig. 8)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"wrote {path}")
+
+
+def plot_feet_cop(ax, cop, polys, title):
+    """Both feet's CoP traces inside their sole outlines (sole frames, feet drawn apart)."""
+    for k, name in enumerate(("left", "right")):
+        v = np.vstack([polys[k], polys[k][:1]])
+        off = 0.12 if k == 0 else -0.12
+        ax.plot(v[:, 0], v[:, 1] + off, "k-")
+        ax.plot(cop[:, k, 0], cop[:, k, 1] + off, ".", ms=2, label=f"{name} CoP")
+    ax.set(aspect="equal", xlabel="sole x [m]", ylabel="sole y (offset) [m]", title=title)
+    ax.legend(fontsize=7)
 
 
 def main(argv=None):

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.double_support import foot_cops, polygon_margin, sole_polygons
+from experiments.double_support import foot_cops, plot_feet_cop, polygon_margin, sole_polygons
 
 ELBOW_DELTA = -0.12
 
@@ -148,13 +148,7 @@ def _plot(path, t, fn_arm, fd, cop, polys, fsm):
     ax[0].legend(fontsize=7)
     ax[1].plot(t, fsm)
     ax[1].set(xlabel="t [s]", ylabel="state", title="FSM state (1..5 = S1..S5)")
-    for k, name in enumerate(("left", "right")):
-        v = np.vstack([polys[k], polys[k][:1]])
-        off = 0.12 if k == 0 else -0.12
-        ax[2].plot(v[:, 0], v[:, 1] + off, "k-")
-        ax[2].plot(cop[:, k, 0], cop[:, k, 1] + off, ".", ms=2, label=f"{name} CoP")
-    ax[2].set(aspect="equal", xlabel="sole x [m]", ylabel="sole y (offset) [m]", title="feet CoP (cf. Fig. 10)")
-    ax[2].legend(fontsize=7)
+    plot_feet_cop(ax[2], cop, polys, "feet CoP (cf. Fig. 10)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"wrote {path}")

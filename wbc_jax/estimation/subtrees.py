@@ -49,12 +49,7 @@ def _partition(info) -> SubtreePartition:
         while x not in roots:
             x = m.body_parentid[x]
         sub[b] = roots.index(x)
-    D = np.zeros((m.nbody, m.nbody))
-    for i in range(1, m.nbody):
-        x = i
-        while x > 0:
-            D[x, i] = 1.0
-            x = m.body_parentid[x]
+    D = info.descendants
     cb = np.array([body_id[s.child_body] for s in info.ft_sensors], dtype=int)
     pb = np.array([body_id[s.parent_body] for s in info.ft_sensors], dtype=int)
     return SubtreePartition(tuple(name(r) for r in roots), np.asarray(roots), sub, sub[cb] if len(cb) else cb,
