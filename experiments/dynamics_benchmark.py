@@ -61,6 +61,8 @@ def main(argv=None):
     ap.add_argument("--out", default="results/dynamics_benchmark.json")
     ap.add_argument("--no-peer", action="store_true", help="skip mjx.forward")
     ap.add_argument("--no-estimation", action="store_true", help="skip the estimation benchmark")
+    ap.add_argument("--estimation-batch", type=int, nargs="+", default=None,
+                    help="batch sizes of the estimation benchmark (default: those of --batch; <= 64 on a CPU)")
     args = ap.parse_args(argv)
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -156,8 +158,12 @@ def main(argv=None):
             return jax.vmap(lambda x, a, f: E.estimate_external_wrenches(r, x, a, f, contacts).wrenches)(st, acc, ft)
 
         est_rows = []
+        est_batches = args.estimation_batch or (batches if on_gpu else [b for b in batches if b <= 64])
         print(f"estimation ({len(robot.ft_sensors)} F/T sensors, {len(contacts)} contacts):")
-        for n in batches:
+        if not on_gpu and args.estimation_batch is None and len(est_batches) < len(batches):
+            print("  (CPU: batches above 64 skipped by default: the compiled estimator stalls in XLA:CPU "
+                  "at batch 1024 with jax 0.10.2; pass --estimation-batch to try)")
+        for n in est_batches:
             st = _random_states(robot, n, rng, dtype)
             acc = jnp.asarray(rng.normal(size=(n, robot.nv)), dtype)
             ft = jnp.asarray(rng.normal(size=(n, len(robot.ft_sensors), 6)), dtype)
