@@ -115,20 +115,14 @@ class Plant:
     mj_model: object
     foot_geoms: tuple  # geom ids of the two sole boxes
     arm_geoms: tuple  # per arm (l, r): geom ids of the forearm and hand capsules
-    skin_adr: tuple  # per arm (l, r): sensordata addresses of its skin touch sensors (forearm, hand)
-    floor_geom: int
     sole_sites: tuple  # site ids of l_sole_contact, r_sole_contact
 
 
 def make_plant(mj_model) -> Plant:
     gid = lambda n: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
-    sid = lambda n: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SENSOR, n)  # noqa: E731
-    skin = tuple(tuple(int(mj_model.sensor_adr[sid(f"{s}_{part}_skin")]) for part in ("forearm", "hand")
-                       if sid(f"{s}_{part}_skin") >= 0) for s in SIDES)
     sites = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f) for f in FEET)
     arms = tuple((gid(f"{s}_forearm_capsule"), gid(f"{s}_hand_capsule")) for s in SIDES)
-    return Plant(mjx.put_model(mj_model), mj_model, (gid("l_sole_box"), gid("r_sole_box")), arms, skin,
-                 gid("floor"), np.asarray(sites))
+    return Plant(mjx.put_model(mj_model), mj_model, (gid("l_sole_box"), gid("r_sole_box")), arms, np.asarray(sites))
 
 
 def contact_wrenches(plant: Plant, d, groups):
@@ -288,3 +282,15 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     init = (d0, jnp.asarray(FSM.S1), key)
     _, logs = jax.lax.scan(step, init, jnp.arange(cfg.n_control))
     return logs
+
+
+def compile_and_run(fn, *args):
+    """``(outputs, compile_s, run_s)`` of ``jax.jit(fn)(*args)``, compilation timed apart."""
+    import time
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    return out, t_compile, time.perf_counter() - t0

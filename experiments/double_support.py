@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -71,7 +70,7 @@ def run(args):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, default_params, make_plant, rollout
+    from experiments.closed_loop import LoopConfig, compile_and_run, default_params, make_plant, rollout
     from wbc_jax.dynamics import total_mass
 
     dtype = jnp.float32 if args.float32 else jnp.float64
@@ -91,13 +90,7 @@ def run(args):
     def one(key):
         return rollout(robot, plant, params, cfg, qpos0, key, sole_centres=centres)
 
-    fn = jax.jit(jax.vmap(one))
-    t0 = time.perf_counter()
-    compiled = fn.lower(keys).compile()
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    logs = jax.block_until_ready(compiled(keys))
-    t_run = time.perf_counter() - t0
+    logs, t_compile, t_run = compile_and_run(jax.vmap(one), keys)
     logs = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], logs)  # robot 0 for the metrics
     t = logs["t"]
     period = 1.0 / 0.15

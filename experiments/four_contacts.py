@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -58,7 +57,7 @@ def arm_points(robot, qpos):
 def run(args):
     jax.config.update("jax_enable_x64", True)
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, default_params, make_plant, rollout
+    from experiments.closed_loop import LoopConfig, compile_and_run, default_params, make_plant, rollout
     from wbc_jax.control import fsm as FSM
 
     dtype = jnp.float64
@@ -79,14 +78,9 @@ def run(args):
     params = default_params(robot, q_home, dtype=dtype, q_des_end=jnp.asarray(q_end, dtype),
                             arm_force=jnp.asarray(args.arm_force, dtype),
                             ft_noise=jnp.full(6, args.ft_noise, dtype))
-    fn = jax.jit(lambda key: rollout(robot, plant, params, cfg, qpos0, key, sole_centres=centres, arm_points=pts))
-    key = jax.random.PRNGKey(0)
-    t0 = time.perf_counter()
-    compiled = fn.lower(key).compile()
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    logs = jax.block_until_ready(compiled(key))
-    t_run = time.perf_counter() - t0
+    logs, t_compile, t_run = compile_and_run(
+        lambda key: rollout(robot, plant, params, cfg, qpos0, key, sole_centres=centres, arm_points=pts),
+        jax.random.PRNGKey(0))
     logs = jax.tree_util.tree_map(np.asarray, logs)
     t = logs["t"]
     fsm = logs["fsm"]
