@@ -185,23 +185,34 @@ def _smoothstep(x):
     return x * x * (3 - 2 * x), 6 * x * (1 - x)
 
 
+def arm_joint_masks(robot):
+    """(2, n) bool: the joints of the left and right arm (shoulder, elbow, wrist)."""
+    names = robot.joint_names
+    return np.array([[n.startswith(f"{s}_") and any(k in n for k in ("shoulder", "elbow", "wrist")) for n in names]
+                     for s in SIDES])
+
+
 def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: LoopConfig, state, t, fsm_state, com0,
-            skin):
+            skin, q_hold=None):
     """One controller step: joint torques (n,), next FSM state, and a log dict.
 
     Contacts, in this order: left sole, right sole (wrenches in sole axes at the centre of the
     largest inscribed circle), left arm, right arm (wrenches in world axes at a nominal point
     under each hand, used when ``cfg.arms``; the skin flag of an arm is its forearm or hand
-    touch sensor). The arm contacts carry the equality
+    touch sensor). The arm contacts are point contacts (force only: their rotational rows
+    are left out of the TSID constraints) and carry the equality
     constraints "normal force = f_d, torque = 0" of §4.4 in the distribution.
     """
     arm_frames = ARM_FRAMES if cfg.arms else ()
     q = controller_quantities(robot, state, FEET + arm_frames)
     mass = total_mass(robot)
+    prev = FSM.active_tasks(fsm_state)
     fsm_state = FSM.fsm_step(fsm_state, t, cfg.t_switch, skin[1], skin[0])
     act = FSM.active_tasks(fsm_state)
     tm = jnp.maximum(t - cfg.settle, 0.0)
     xd, xd_dot, xd_ddot = MOM.com_sinusoid(tm, com0, params.com_amplitude, params.com_frequency, params.com_axis)
+    moving = t >= cfg.settle  # before: the reference rests at com0 (velocity and acceleration zero)
+    xd_dot, xd_ddot = jnp.where(moving, xd_dot, 0.0), jnp.where(moving, xd_ddot, 0.0)
     hdot_star = MOM.momentum_rate_reference(mass, q["com"], q["momentum"], xd, xd_dot, xd_ddot, params.momentum)
     nu = state.generalized_velocity()
     dtype = q["com"].dtype
@@ -210,10 +221,12 @@ def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: Loop
         pos, rot = q["pose"][f]
         J, a, r = _point(q["J"][f], q["Jdot_nu"][f], nu, rot, c)
         points.append(pos + r), rots.append(rot), Jc.append(J), Jdnu.append(a)
+    point_rows = jnp.asarray([1.0, 1.0, 1.0, 0.0, 0.0, 0.0], dtype)  # an arm contact does not constrain rotation
     for f, c in zip(arm_frames, arm_points):
         pos, rot = q["pose"][f]
         J, a, r = _point(q["J"][f], q["Jdot_nu"][f], nu, rot, c)
-        points.append(pos + r), rots.append(jnp.eye(3, dtype=dtype)), Jc.append(J), Jdnu.append(a)
+        points.append(pos + r), rots.append(jnp.eye(3, dtype=dtype)), Jc.append(J * point_rows[:, None])
+        Jdnu.append(a * point_rows)
     points, rots = jnp.stack(points), jnp.stack(rots)
     nc = len(points)
     feet_on = act.feet | (fsm_state == FSM.S1)  # standing from the start: the feet are always contacts
@@ -224,12 +237,14 @@ def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: Loop
     weights = jnp.concatenate([params.foot_weights] + ([params.arm_weights] if cfg.arms else []))
     equality = None
     if cfg.arms:
-        E = np.zeros((8, 6 * nc))
-        for k in range(2):  # arm k: normal (world z) force and the three torques
-            for row, col in enumerate((2, 3, 4, 5)):
-                E[4 * k + row, 6 * (2 + k) + col] = 1.0
-        e = jnp.concatenate([jnp.stack([params.arm_force, 0.0, 0.0, 0.0])] * 2).astype(dtype)
-        eq_active = jnp.concatenate([jnp.full(4, act.left_arm), jnp.full(4, act.right_arm)])
+        # §4.4: w_la = w_ra = w_d, the whole arm wrench is prescribed: normal (world z) force
+        # f_d, no tangential force, no torque
+        E = np.zeros((12, 6 * nc))
+        for k in range(2):
+            E[6 * k:6 * k + 6, 6 * (2 + k):6 * (3 + k)] = np.eye(6)
+        w_d = jnp.zeros(6, dtype).at[2].set(params.arm_force)
+        e = jnp.concatenate([w_d, w_d])
+        eq_active = jnp.concatenate([jnp.full(6, act.left_arm), jnp.full(6, act.right_arm)])
         equality = (jnp.asarray(E, dtype), e, eq_active)
     dist = DIST.distribute_forces(C, hdot_star, f_grav, weights, jnp.zeros(6 * nc, dtype), active, equality)
     f_local = dist.f.reshape(nc, 6)
@@ -240,14 +255,22 @@ def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: Loop
     dq = params.q_des_end - params.q_des
     q_des = params.q_des + s_ramp * dq
     qd_des = ds / params.posture_ramp[1] * dq * ((t >= params.posture_ramp[0]) & (s_ramp < 1.0))
+    if cfg.arms:
+        # on contact, an arm's posture reference becomes its posture at contact (it no longer
+        # pushes the arm towards the table: the force task regulates the contact)
+        masks = jnp.asarray(arm_joint_masks(robot))
+        for k, (was, now) in enumerate(((prev.left_arm, act.left_arm), (prev.right_arm, act.right_arm))):
+            q_hold = jnp.where(masks[k] & now & ~was, state.joint_positions, q_hold)
+            q_des = jnp.where(masks[k] & now, q_hold, q_des)
+            qd_des = jnp.where(masks[k] & now, 0.0, qd_des)
     qerr = state.joint_positions - q_des
     qdd_star = -params.posture_kd * (state.joint_velocities - qd_des) - params.posture_kp * qerr
     Jq = jnp.concatenate([jnp.zeros((n, 6), dtype), jnp.eye(n, dtype=dtype)], 1)
     res = TSID.prioritized_tsid(q["M"], q["h"], jnp.concatenate(Jc, 0), jnp.concatenate(Jdnu), f_world,
                                 [(Jq, qdd_star)], active, n)
-    log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok,
+    log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok, contact_points=points,
                f_star=f_world.reshape(nc, 6))
-    return res.tau, fsm_state, log
+    return res.tau, fsm_state, q_hold, log
 
 
 def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos0, key,
@@ -267,19 +290,20 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         return mjx.step(m, d), None
 
     def step(carry, k):
-        d, fsm_state, key = carry
+        d, fsm_state, q_hold, key = carry
         key, sub = jax.random.split(key)
         t = k * cfg.control_dt
         state, ft, skin = sense(robot, plant, d, sub, params.ft_noise)
-        tau, fsm_state, log = control(robot, sole_centres, arm_points, params, cfg, state, t, fsm_state, com0, skin)
+        tau, fsm_state, q_hold, log = control(robot, sole_centres, arm_points, params, cfg, state, t, fsm_state, com0,
+                                              skin, q_hold)
         tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)  # never NaN to the plant
         d, _ = jax.lax.scan(lambda dd, _: plant_step(dd, tau), d, None, length=cfg.substeps)
         wc = contact_wrenches(plant, d, groups)
-        log.update(t=t, tau=tau, foot_wrench_world=wc[:2], arm_wrench_world=wc[2:], base_height=d.qpos[2], skin=skin,
+        log.update(t=t, tau=tau, q=state.joint_positions, foot_wrench_world=wc[:2], arm_wrench_world=wc[2:], base_height=d.qpos[2], skin=skin,
                    sole_pos=d.site_xpos[plant.sole_sites], sole_rot=d.site_xmat[plant.sole_sites])
-        return (d, fsm_state, key), log
+        return (d, fsm_state, q_hold, key), log
 
-    init = (d0, jnp.asarray(FSM.S1), key)
+    init = (d0, jnp.asarray(FSM.S1), state0.joint_positions, key)
     _, logs = jax.lax.scan(step, init, jnp.arange(cfg.n_control))
     return logs
 

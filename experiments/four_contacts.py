@@ -1,6 +1,6 @@
 """Paper §4.4, second experiment: four non-coplanar contacts (both feet and both forearms).
 
-    python -m experiments.four_contacts --out DIR [--duration 8] [--arm-force 10] [--mass-error 0.0]
+    python -m experiments.four_contacts --out DIR [--duration 8] [--arm-force 2] [--mass-error 0.0]
 
 The CoM reference is held at its initial position; the posture reference ramps (from
 0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.12 rad, which
@@ -31,7 +31,7 @@ import numpy as np
 
 from experiments.double_support import foot_cops, plot_feet_cop, polygon_margin, sole_polygons
 
-ELBOW_DELTA = -0.12
+ELBOW_DELTA = -0.25
 
 
 def arm_points(robot, qpos):
@@ -54,37 +54,63 @@ def arm_points(robot, qpos):
     return np.asarray(out)
 
 
-def run(args):
-    jax.config.update("jax_enable_x64", True)
+def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_error=0.0, ft_noise=0.0,
+          start_elbow_delta=0.0, posture_ramp=(0.5, 2.0), dtype=jnp.float64):
+    """Everything a four-contact rollout needs: ``dict(robot, plant, params, cfg, qpos0,
+    centres, arm_points, polygons)``; ``robot`` is the controller's model (masses scaled by
+    ``1 + mass_error``), the plant keeps the true one. ``start_elbow_delta`` starts the robot
+    with its elbows already lowered by that much (the tests use it to shorten the approach)."""
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, compile_and_run, default_params, make_plant, rollout
-    from wbc_jax.control import fsm as FSM
+    from experiments.closed_loop import LoopConfig, default_params, make_plant
 
-    dtype = jnp.float64
-    robot = wbc_jax.load_robot(args.robot, scene="table")
+    robot = wbc_jax.load_robot(robot_name, scene="table")
     plant = make_plant(robot.mj_model)
-    if args.mass_error:
-        robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + args.mass_error))
+    if mass_error:
+        robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + mass_error))
     polys, centres = sole_polygons(robot)
-    qpos0 = robot.mj_model.key_qpos[0]
+    qpos0 = robot.mj_model.key_qpos[0].copy()
+    elbows = [robot.joint_index(f"{side}_elbow") for side in ("l", "r")]
+    qpos0[7 + np.asarray(elbows)] += start_elbow_delta
     q_home = qpos0[7:].copy()
     q_end = q_home.copy()
-    for side in ("l", "r"):
-        q_end[robot.joint_index(f"{side}_elbow")] += ELBOW_DELTA
+    q_end[elbows] += ELBOW_DELTA - start_elbow_delta
     q_target = qpos0.copy()
     q_target[7:] = q_end
-    pts = arm_points(robot, q_target)
-    cfg = LoopConfig(duration=args.duration, arms=True, settle=1e9)  # CoM held
+    cfg = LoopConfig(duration=duration, arms=True, settle=1e9, t_switch=0.2)  # CoM held; S1 -> S2 at 0.2 s
     params = default_params(robot, q_home, dtype=dtype, q_des_end=jnp.asarray(q_end, dtype),
-                            arm_force=jnp.asarray(args.arm_force, dtype),
-                            ft_noise=jnp.full(6, args.ft_noise, dtype))
-    logs, t_compile, t_run = compile_and_run(
-        lambda key: rollout(robot, plant, params, cfg, qpos0, key, sole_centres=centres, arm_points=pts),
-        jax.random.PRNGKey(0))
+                            arm_force=jnp.asarray(arm_force, dtype), ft_noise=jnp.full(6, ft_noise, dtype),
+                            posture_ramp=jnp.asarray(posture_ramp, dtype))
+    return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres,
+                arm_points=arm_points(robot, q_target), polygons=polys)
+
+
+def simulate(e, key):
+    """One rollout of a :func:`setup` dict."""
+    from experiments.closed_loop import rollout
+
+    return rollout(e["robot"], e["plant"], e["params"], e["cfg"], e["qpos0"], key, sole_centres=e["centres"],
+                   arm_points=e["arm_points"])
+
+
+def fsm_visited(fsm):
+    """The FSM states in the order they were visited."""
+    fsm = np.asarray(fsm)
+    return [int(fsm[0])] + [int(s) for a, s in zip(fsm[:-1], fsm[1:]) if s != a]
+
+
+def run(args):
+    jax.config.update("jax_enable_x64", True)
+    from experiments.closed_loop import compile_and_run
+    from wbc_jax.control import fsm as FSM
+
+    e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
+              ft_noise=args.ft_noise)
+    cfg, polys = e["cfg"], e["polygons"]
+    logs, t_compile, t_run = compile_and_run(lambda key: simulate(e, key), jax.random.PRNGKey(0))
     logs = jax.tree_util.tree_map(np.asarray, logs)
     t = logs["t"]
     fsm = logs["fsm"]
-    visited = [int(fsm[0])] + [int(s) for a, s in zip(fsm[:-1], fsm[1:]) if s != a]
+    visited = fsm_visited(fsm)
     A = logs["arm_wrench_world"]  # (T, 2, 6)
     fn_arm = A[..., 2]
     active = {"l": np.isin(fsm, [FSM.S4, FSM.S5]), "r": np.isin(fsm, [FSM.S3, FSM.S5])}
@@ -120,6 +146,7 @@ def run(args):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     _plot(out / "four_contacts.png", t, fn_arm, args.arm_force, cop, polys, fsm)
     print(json.dumps(metrics, indent=2))
     return metrics
@@ -153,7 +180,7 @@ def main(argv=None):
     ap.add_argument("--out", default="results/four_contacts")
     ap.add_argument("--robot", default="iCubGazeboV2_5")
     ap.add_argument("--duration", type=float, default=8.0)
-    ap.add_argument("--arm-force", type=float, default=10.0, help="regulated normal force f_d of each arm (N)")
+    ap.add_argument("--arm-force", type=float, default=2.0, help="regulated normal force f_d of each arm (N)")
     ap.add_argument("--mass-error", type=float, default=0.0)
     ap.add_argument("--ft-noise", type=float, default=0.0)
     return run(ap.parse_args(argv))

@@ -140,9 +140,11 @@ def _add_scene(root: ET.Element, scene: str, m: mujoco.MjModel, qpos, is_icub: b
             xs.append(ends @ forward)
         top = min(lows) - 0.005  # just below the forearms: contact is made by lowering them
         near = min(min(x) for x in xs) - 0.04  # the whole forearm is above the table
-        depth, width = 0.3, 0.8
-        centre = forward * (near + depth / 2) + np.array([0, 0, top / 2])
+        # The table is its top plate only (legs far away): the feet stand under its near edge,
+        # as in front of a real table, and never touch it.
+        depth, width, thickness = 0.3, 0.8, 0.03
+        centre = forward * (near + depth / 2) + np.array([0, 0, top - thickness / 2])
         yaw = np.arctan2(forward[1], forward[0])
-        ET.SubElement(world, "geom", name="table", type="box", size=f"{depth / 2} {width / 2} {top / 2}",
+        ET.SubElement(world, "geom", name="table", type="box", size=f"{depth / 2} {width / 2} {thickness / 2}",
                       pos=" ".join(repr(float(x)) for x in centre), euler=f"0 0 {yaw}", rgba=".6 .45 .3 1",
                       friction="1 0.005 0.0001", **ENV_COLLISION)

@@ -152,6 +152,13 @@ def test_table_scene_puts_a_table_under_the_forearms():
         low = ends[:, 2].min() - m.geom_size[g][0]
         assert 0.0 < low - top < 0.02
     assert 0.3 < top < 0.8
+    # standing at home, nothing touches the table (the feet stand under its near edge)
+    touching = {tuple(sorted(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in (c.geom1, c.geom2)))
+                for c in d.contact[:d.ncon]}
+    assert touching <= {("floor", "l_sole_box"), ("floor", "r_sole_box")}
+    for side in ("l", "r"):
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{side}_sole_box")
+        assert mujoco.mj_geomDistance(m, d, g, t, 1.0, None) > 0.05
 
 
 def test_other_icub_variants_load():

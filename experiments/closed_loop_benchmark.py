@@ -1,0 +1,121 @@
+"""Throughput of the closed loop: simulated seconds per wall-clock second, batch 1 and batched.
+
+    python -m experiments.closed_loop_benchmark [--experiment double_support|four_contacts]
+        [--batches 1,4096] [--duration 2.0] [--chunk 0] [--float32] [--out results/closed_loop_benchmark.json]
+
+Each robot of a batch runs the whole closed loop (MJX plant at 1 kHz, controller at 100 Hz)
+with its own gains: the CoM stiffness and momentum damping spread linearly between those of
+``default_params`` with ``com_omega`` 6 and 10 rad/s
+(double support) or the regulated arm force f_d over [1, 3] N (four contacts). Compilation is
+timed apart from the run. ``--chunk N`` runs a batch as sequential vmapped chunks of N robots
+(``jax.lax.map`` with ``batch_size``), which bounds memory. Prints a table and writes JSON:
+per batch ``compile_s``, ``run_s``, ``sim_seconds_per_wall_second`` (batch x duration / run_s),
+``robot_steps_per_second`` (plant steps of all robots per second), ``fell_fraction``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _setup(args):
+    from experiments.closed_loop import LoopConfig, default_params, make_plant
+    from experiments.double_support import sole_polygons
+
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    if args.experiment == "four_contacts":
+        from experiments.four_contacts import setup
+
+        e = setup(args.robot, duration=args.duration, dtype=dtype)
+        e["robot"] = e["robot"].astype(dtype)
+        base = e["params"]
+
+        def params_for(s):  # s in [0, 1]
+            return base.__class__(**{**base.__dict__, "arm_force": jnp.asarray(1.0 + 2.0 * s, dtype)})
+
+        return e, params_for
+    import wbc_jax
+
+    robot = wbc_jax.load_robot(args.robot, scene="flat").astype(dtype)
+    plant = make_plant(robot.mj_model)
+    _, centres = sole_polygons(robot)
+    qpos0 = robot.mj_model.key_qpos[0]
+    cfg = LoopConfig(duration=args.duration)
+
+    def params_for(s):
+        return default_params(robot, qpos0[7:], dtype=dtype, com_omega=6.0 + 4.0 * s)
+
+    e = dict(robot=robot, plant=plant, cfg=cfg, qpos0=qpos0, centres=centres, arm_points=None)
+    return e, params_for
+
+
+def run(args):
+    if not args.float32:
+        jax.config.update("jax_enable_x64", True)
+    from experiments.closed_loop import compile_and_run, rollout
+
+    e, params_for = _setup(args)
+    cfg = e["cfg"]
+    rows = []
+    for batch in args.batches:
+        s = np.linspace(0.0, 1.0, batch)
+        params = [params_for(float(x)) for x in s[: min(batch, 2)]]
+        # build the batched pytree without a Python loop over 4096 robots: interpolate leaves
+        p0, p1 = params[0], params[-1]
+        w = jnp.asarray(s, p0.q_des.dtype)
+        batched = jax.tree_util.tree_map(
+            lambda a, b: a[None] + (b - a)[None] * w.reshape((-1,) + (1,) * jnp.ndim(a)), p0, p1)
+        keys = jax.random.split(jax.random.PRNGKey(0), batch)
+
+        def one(p, k):
+            logs = rollout(e["robot"], e["plant"], p, cfg, e["qpos0"], k, sole_centres=e["centres"],
+                           arm_points=e["arm_points"])
+            h = logs["base_height"]
+            return dict(fell=jnp.min(h) < h[0] - 0.1, tsid_ok=jnp.mean(logs["tsid_ok"]),
+                        final_com=logs["com"][-1])
+
+        if args.chunk and args.chunk < batch:
+            fn = lambda P, K: jax.lax.map(lambda a: one(*a), (P, K), batch_size=args.chunk)  # noqa: E731
+        else:
+            fn = jax.vmap(one)
+        out, t_compile, t_run = compile_and_run(fn, batched, keys)
+        row = dict(batch=batch, duration_s=cfg.duration, compile_s=t_compile, run_s=t_run,
+                   sim_seconds_per_wall_second=batch * cfg.duration / t_run,
+                   robot_steps_per_second=batch * cfg.n_control * cfg.substeps / t_run,
+                   fell_fraction=float(np.mean(np.asarray(out["fell"]))),
+                   tsid_ok_fraction=float(np.mean(np.asarray(out["tsid_ok"]))), chunk=args.chunk or None)
+        rows.append(row)
+        print(f"batch {batch:6d}  compile {t_compile:7.1f} s  run {t_run:8.2f} s  "
+              f"{row['sim_seconds_per_wall_second']:9.2f} sim-s/wall-s  fell {row['fell_fraction']:.3f}", flush=True)
+    result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
+                  control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
+                  device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
+                  n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+    return result
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--experiment", choices=("double_support", "four_contacts"), default="double_support")
+    ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name or generated MJCF path")
+    ap.add_argument("--batches", type=lambda s: [int(x) for x in s.split(",")], default=[1, 4096])
+    ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds per rollout")
+    ap.add_argument("--chunk", type=int, default=0, help="robots per sequential vmapped chunk (0: whole batch)")
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--out", default="results/closed_loop_benchmark.json")
+    return run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()
