@@ -1,0 +1,134 @@
+"""Where the closed loop's time goes: the plant step, the controller step, and the SVDs.
+
+    python -m experiments.loop_components_benchmark [--batches 1,4096] [--float32]
+        [--out results/loop_components.json]
+
+Times, each as a ``lax.scan`` compiled apart and run on a fixed standing state of the iCub,
+at every batch size (``vmap``):
+
+* ``plant_step``: one MJX ``step`` of the flat scene (contacts, constraint solver);
+* ``control_step``: one controller step of the double-support experiment
+  (``experiments.closed_loop.control``: model quantities, force distribution, prioritized
+  TSID);
+* ``svd_<rows>x<cols>_<algorithm>``: one thin SVD of the sizes the controller decomposes
+  (TSID levels, force distribution) with each algorithm of ``jax.lax.linalg.SvdAlgorithm``
+  (those the backend lacks are reported as errors).
+
+Prints milliseconds per call and per robot, writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+N_REPEAT = 20
+
+
+def _time(fn, *args):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    return t_compile, (time.perf_counter() - t0) / N_REPEAT
+
+
+def _repeat(f):
+    """``x -> f`` applied ``N_REPEAT`` times in a scan (its output fed back where shapes allow)."""
+    def run(x):
+        def body(c, _):
+            return f(c), None
+        return jax.lax.scan(body, x, None, length=N_REPEAT)[0]
+    return run
+
+
+def run(args):
+    if not args.float32:
+        jax.config.update("jax_enable_x64", True)
+    import mujoco
+    from mujoco import mjx
+
+    import wbc_jax
+    from experiments.closed_loop import LoopConfig, control, default_params, make_plant
+    from experiments.double_support import sole_polygons
+    from wbc_jax import RobotState
+
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    robot = wbc_jax.load_robot(args.robot, scene="flat").astype(dtype)
+    plant = make_plant(robot.mj_model)
+    _, centres = sole_polygons(robot)
+    qpos0 = robot.mj_model.key_qpos[0]
+    params = default_params(robot, qpos0[7:], dtype=dtype)
+    cfg = LoopConfig()
+    m = plant.mjx_model
+    d0 = mjx.forward(m, mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype)))
+    state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
+    com0 = jnp.asarray(np.asarray(d0.subtree_com[1]), dtype)
+    tau0 = jnp.zeros(robot.n_joints, dtype)
+
+    def plant_step(d):
+        return mjx.step(m, d.replace(ctrl=tau0.astype(d.qpos.dtype)))
+
+    def control_step(tau):
+        # the state depends on the carried torques, so nothing is hoisted out of the scan
+        state = state0.replace(joint_positions=state0.joint_positions + 1e-9 * tau)
+        out, _, _, _ = control(robot, jnp.asarray(centres, dtype), jnp.zeros((2, 3), dtype), params, cfg, state,
+                               jnp.asarray(0.5, dtype), jnp.asarray(2), com0, jnp.zeros(2, bool),
+                               state0.joint_positions)
+        return out
+
+    rng = np.random.default_rng(0)
+    # TSID levels of double support (x = (nudot, f): 38 + 12 columns): constraints 18 rows,
+    # posture 32 rows; four contacts: 62 columns; the distribution: 6 x 12
+    mats = {f"{r}x{c}": jnp.asarray(rng.standard_normal((r, c)), dtype) for r, c in ((18, 50), (32, 62), (6, 12))}
+    algorithms = [a for a in jax.lax.linalg.SvdAlgorithm if a.name != "DEFAULT"]
+    rows = []
+    for batch in args.batches:
+        tile = lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x))  # noqa: E731
+        cases = {"plant_step": (plant_step, jax.tree_util.tree_map(tile, d0)),
+                 "control_step": (control_step, tile(tau0))}
+        for name, a in mats.items():
+            for alg in [None] + algorithms:
+                def f(x, alg=alg):
+                    s = jax.lax.linalg.svd(x, full_matrices=False, compute_uv=True, algorithm=alg)[1]
+                    return x + 1e-9 * s.sum()
+                cases[f"svd_{name}_{alg.name.lower() if alg else 'default'}"] = (f, tile(a))
+        for name, (f, x) in cases.items():
+            try:
+                t_compile, t = _time(jax.vmap(_repeat(f)), x)
+                row = dict(batch=batch, case=name, compile_s=t_compile, ms_per_call=1e3 * t,
+                           us_per_robot=1e6 * t / batch)
+            except Exception as e:  # an algorithm the backend lacks
+                row = dict(batch=batch, case=name, error=f"{type(e).__name__}: {str(e)[:200]}")
+            rows.append(row)
+            msg = (f"{row['ms_per_call']:10.3f} ms/call {row['us_per_robot']:10.2f} us/robot"
+                   if "error" not in row else row["error"][:80])
+            print(f"batch {batch:6d} {name:28s} {msg}", flush=True)
+    result = dict(precision="float32" if args.float32 else "float64", rows=rows, device=jax.devices()[0].device_kind,
+                  jax=jax.__version__, mujoco=mujoco.__version__)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+    return result
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name or generated MJCF path")
+    ap.add_argument("--batches", type=lambda s: [int(x) for x in s.split(",")], default=[1, 4096])
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--out", default="results/loop_components.json")
+    return run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()
