@@ -12,7 +12,7 @@ from experiments.double_support import sole_polygons
 from wbc_jax.control import ControlError, MomentumGains, check_task_set
 from wbc_jax.errors import ShapeError
 
-BATCH = 8  # larger CPU batches of the full rollout stalled in XLA:CPU here (see the issue note)
+BATCH, CHUNK = 64, 8  # vmapped chunks of 8 in sequence: one vmap over 64+ rollouts stalls XLA:CPU (jax 0.10)
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,10 @@ def test_batched_rollout_over_gains(setup):
     params = jax.vmap(lambda s: base.__class__(**{**base.__dict__, "posture_kp": base.posture_kp * s,
                                                   "com_amplitude": base.com_amplitude * s}))(scale)
     keys = jax.random.split(jax.random.PRNGKey(0), BATCH)
-    run = jax.jit(jax.vmap(lambda p, k: rollout(robot, plant, p, cfg, qpos0, k, sole_centres=centres)))
+    def one(p, k):  # (lax.map's chunking cannot reshape the empty arm logs of a two-contact run)
+        return {n: v for n, v in rollout(robot, plant, p, cfg, qpos0, k, sole_centres=centres).items() if v.size}
+
+    run = jax.jit(lambda P, K: jax.lax.map(lambda a: one(*a), (P, K), batch_size=CHUNK))
     logs = run(params, keys)
     tau = np.asarray(logs["tau"])
     assert tau.shape == (BATCH, cfg.n_control, robot.n_joints) and np.all(np.isfinite(tau))
