@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from wbc_jax.dynamics import _stages as S
-from wbc_jax.dynamics.centroidal import _com, _shift
+from wbc_jax.dynamics.centroidal import _com, _shift_rows
 from wbc_jax.dynamics.frames import _frame_bias_acceleration, _frame_jacobian
 from wbc_jax.dynamics.rigid_body import _mass_matrix, _rne
 
@@ -14,7 +14,7 @@ def whole_body_bundle(robot, state, frames=("l_sole", "r_sole")):
     M = _mass_matrix(robot, st)
     out = {"M": M, "h": _rne(robot, st), "J": {f: _frame_jacobian(robot, st, robot.frame_id(f)) for f in frames}}
     if robot.floating_base:
-        out["A_G"] = _shift(robot, st, _com(robot, st)) @ M[:6]
+        out["A_G"] = _shift_rows(robot, st, _com(robot, st), M[:6])
     return out
 
 
@@ -26,7 +26,7 @@ def controller_quantities(robot, state, frames):
     st = S.stages(robot, state)
     M = _mass_matrix(robot, st)
     com = _com(robot, st)
-    A = _shift(robot, st, com) @ M[:6]
+    A = _shift_rows(robot, st, com, M[:6])
     out = {"M": M, "h": _rne(robot, st), "com": com, "A_G": A, "momentum": A @ state.generalized_velocity(),
            "J": {}, "Jdot_nu": {}, "pose": {}}
     for f in frames:

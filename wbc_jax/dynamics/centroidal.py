@@ -22,9 +22,9 @@ def total_mass(robot):
 
 
 def _com(robot, st):
-    pi = robot.inertial_params.astype(st.qvel.dtype)
-    xpos, xmat = st.d.xpos[1:], st.d.xmat[1:]
-    first = pi[:, :1] * xpos + jnp.einsum("bij,bj->bi", xmat, pi[:, 1:4])
+    pi = robot.inertial_params.astype(st.dtype)
+    xpos, xmat = st.xpos[1:], st.xmat[1:]
+    first = pi[:, :1] * xpos + S.mat3_vec(xmat, pi[:, 1:4])
     return jnp.sum(first, 0) / jnp.sum(pi[:, 0])
 
 
@@ -34,16 +34,27 @@ def com_position(robot, state):
 
 
 def _shift(robot, st, c):
-    o = st.d.xpos[robot.info.root_body]
+    """(6, 6) ``X_GB = [[1, 0], [-skew(c - p_B), 1]]``: momentum about the base origin -> about ``c``."""
+    o = st.xpos[robot.info.root_body]
     eye = jnp.eye(3, dtype=c.dtype)
     zero = jnp.zeros((3, 3), c.dtype)
     return jnp.block([[eye, zero], [-skew(c - o), eye]])
 
 
+def _shift_rows(robot, st, c, X):
+    """``X_GB @ X`` for (6, n) rows ``X = [X_lin; X_ang]``, element-wise:
+    ``[X_lin; X_ang - (c - p_B) x X_lin]`` (column by column)."""
+    r = c - st.xpos[robot.info.root_body]
+    lin, ang = X[:3], X[3:6]
+    x, y, z = lin[0:1], lin[1:2], lin[2:3]
+    rx = jnp.concatenate([r[1] * z - r[2] * y, r[2] * x - r[0] * z, r[0] * y - r[1] * x], 0)
+    return jnp.concatenate([lin, ang - rx], 0)
+
+
 def _cmm(robot, st):
     robot.require_floating_base("the centroidal momentum matrix")
     c = _com(robot, st)
-    return _shift(robot, st, c) @ _mass_matrix(robot, st)[:6], c
+    return _shift_rows(robot, st, c, _mass_matrix(robot, st)[:6]), c
 
 
 def centroidal_momentum_matrix(robot, state):
@@ -66,7 +77,7 @@ def _centroidal_bias(robot, st):
     robot.require_floating_base("centroidal_bias")
     c = _com(robot, st)
     h = _rne(robot, st)
-    g = robot.mjx_model.opt.gravity.astype(c.dtype)
+    g = S.gravity(robot, c.dtype)
     return _shift(robot, st, c) @ h[:6] + jnp.concatenate([total_mass(robot).astype(c.dtype) * g, jnp.zeros(3, c.dtype)])
 
 

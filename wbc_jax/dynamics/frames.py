@@ -16,16 +16,15 @@ def frame_pose(robot, state, frame: str):
 
 
 def _frame_jacobian(robot, st, fid: int):
-    # MJX's ``jac`` with the supporting-dof mask built once on the host instead of by a
-    # scan over the tree at every call.
+    """Rows ``[linear; angular]``: a frame on body ``b`` at ``p`` moves with
+    ``omega = sum_k A[b, k] S_k^ang nu_k`` and ``v_p = sum_k A[b, k] (S_k^lin + S_k^ang x (p - ref)) nu_k``
+    (``S`` is already in mixed coordinates; ``A[b]`` is the static mask of the supporting dofs)."""
     pos, _, b = S.point_kinematics(robot, st, fid)
-    cdof = st.d.cdof
-    offset = pos - st.d.subtree_com[robot.info.root_body]
-    mask = jnp.asarray(robot.info.dof_ancestors[b], cdof.dtype)
-    jacp = (cdof[:, 3:] + jnp.cross(cdof[:, :3], offset)) * mask[:, None]
-    jacr = cdof[:, :3] * mask[:, None]
-    J = jnp.concatenate([jacp.T, jacr.T], 0)
-    return S.to_mixed_cols(st.R_base, J) if robot.floating_base else J
+    cdof = st.cdof
+    mask = jnp.asarray(robot.info.dof_ancestors[b], cdof.dtype)[:, None]
+    jacp = (cdof[:, 3:] + S.cross(cdof[:, :3], pos - st.ref)) * mask
+    jacr = cdof[:, :3] * mask
+    return jnp.concatenate([jacp, jacr], 1).T
 
 
 def frame_jacobian(robot, state, frame: str):
@@ -34,15 +33,17 @@ def frame_jacobian(robot, state, frame: str):
 
 
 def _frame_bias_acceleration(robot, st, fid: int):
+    """Classical acceleration of the frame origin at ``nudot = 0``: with the body's spatial bias
+    acceleration ``[alpha; a_C] = A[b] (Sdot * nu)`` and velocity ``[omega; v_C]`` in ``C``,
+    ``a_p = a_C + alpha x r + omega x v_p`` with ``r = p - ref``, ``v_p = v_C + omega x r``."""
     pos, _, b = S.point_kinematics(robot, st, fid)
-    ref = st.d.subtree_com[robot.info.root_body]
-    anc = jnp.asarray(robot.info.dof_ancestors[b], st.qvel.dtype)
-    cacc = anc @ (st.d.cdof_dot * st.qvel[:, None])
-    cvel = st.d.cvel[b]
-    r = pos - ref
+    anc = jnp.asarray(robot.info.dof_ancestors[b], st.dtype)
+    cacc = jnp.sum(anc[:, None] * (st.cdof_dot * st.nu[:, None]), 0)
+    cvel = st.cvel[b]
+    r = pos - st.ref
     w = cvel[:3]
-    v_p = cvel[3:] + jnp.cross(w, r)
-    a_p = cacc[3:] + jnp.cross(cacc[:3], r) + jnp.cross(w, v_p)
+    v_p = cvel[3:] + S.cross(w, r)
+    a_p = cacc[3:] + S.cross(cacc[:3], r) + S.cross(w, v_p)
     return jnp.concatenate([a_p, cacc[:3]])
 
 

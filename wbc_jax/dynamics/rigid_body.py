@@ -1,8 +1,20 @@
 """Mass matrix, bias forces, inverse and forward dynamics (mixed representation).
 
 ``M(q) nudot + h(q, nu) = [0; tau] + sum_F J_F^T w_F`` (paper eq. 7) with ``h = C nu + g``.
-Built on MJX's ``crb`` and ``rne`` (see :mod:`wbc_jax.dynamics._stages`); joint damping,
-friction loss and armature are excluded (they are plant properties).
+Dense formulations over the stages of :mod:`wbc_jax.dynamics._stages` (motion subspaces
+``S`` (nv, 6), body inertias ``I_b`` and velocities ``V_b`` in the frame ``C`` at the base
+origin, the static ancestor matrix ``A`` (nbody, nv)):
+
+* Mass matrix (composite rigid bodies): the composite inertia seen by dof ``k`` is
+  ``Ic_k = sum_b A[b, k] I_b`` (one product with ``A^T``), ``F_k = Ic_k S_k``, and
+  ``M[i, j] = F_i . S_j`` when dof ``j`` supports dof ``i``'s body (``j <= i``), mirrored to
+  the upper triangle; one element-wise expression over the (nv, nv) output.
+* Bias forces / inverse dynamics (Newton-Euler without a tree scan): body accelerations
+  ``a = A (Sdot * nu + S * nudot) - [0; g]``, body forces
+  ``f_b = I_b a_b + V_b x* (I_b V_b)``, and ``tau_k = S_k . sum_b A[b, k] f_b`` (the
+  sub-tree sum and the projection in one product with ``A^T``).
+
+Joint damping, friction loss and armature are excluded (they are plant properties).
 """
 
 from __future__ import annotations
@@ -10,41 +22,40 @@ from __future__ import annotations
 import jax
 import numpy as np
 import jax.numpy as jnp
-from mujoco import mjx
 
 from wbc_jax.dynamics import _stages as S
 from wbc_jax.errors import ShapeError
 
 
-def _mass_matrix(robot, st: S.Stages):
-    """Composite-rigid-body mass matrix from MJX's ``cinert``/``cdof``.
+def _pair_dot(X, Y):
+    """(n, n) ``X[i] . Y[j]`` for (n, 6) rows, as element-wise products (fusible)."""
+    return sum(X[:, None, c] * Y[None, :, c] for c in range(X.shape[-1]))
 
-    Same algorithm as MJX's ``crb`` + ``make_m``, with the composite inertias summed by a
-    static descendant matrix instead of a reverse tree scan (whose scatter-add trips an XLA
-    GPU layout check under ``vmap`` in jax 0.11), and without armature.
-    """
+
+def _mass_matrix(robot, st: S.Stages):
+    """(nv, nv) mixed mass matrix by composite rigid bodies (see the module docstring)."""
     info = robot.info
-    dtype = st.qvel.dtype
-    crb = jnp.asarray(info.descendants, dtype) @ st.d._impl.cinert  # (nbody, 10)
+    dtype = st.dtype
+    crb = S.tree_matmul(info.dof_ancestors.T, st.cinert)  # (nv, 10) composite inertia of each dof's sub-tree
+    F = S.inert_mul(crb, st.cdof)  # (nv, 6)
     dof_body = info.mj_model.dof_bodyid
-    cdof = st.d.cdof
-    F = jax.vmap(S.inert_mul)(crb[dof_body], cdof)  # (nv, 6)
-    Mc = F @ cdof.T  # Mc[i, j] = cdof_j^T I_c(b(i)) cdof_i
-    lower = jnp.asarray(np.tril(info.dof_ancestors[dof_body]), dtype)  # j supports body(i), j <= i
-    L = Mc * lower
-    M = L + L.T - jnp.diag(jnp.diag(L))
-    if robot.floating_base:
-        M = S.to_mixed_cols(st.R_base, S.to_mixed_rows(st.R_base, M))
-    return M
+    low = np.tril(info.dof_ancestors[dof_body])  # low[i, j] = 1: dof j supports body(i), j <= i
+    half = low - 0.5 * np.eye(len(low))  # the diagonal comes from both halves
+    return jnp.asarray(half, dtype) * _pair_dot(F, st.cdof) + jnp.asarray(half.T, dtype) * _pair_dot(st.cdof, F)
+
+
+def _body_forces(robot, st: S.Stages, qacc=None):
+    """(nbody, 6) net body forces ``I a + V x* I V`` in ``C``, gravity as a base acceleration."""
+    dtype = st.dtype
+    g = S.gravity(robot, dtype)
+    cacc = S.bias_accelerations(robot, st, qacc) + jnp.concatenate([jnp.zeros(3, dtype), -g])
+    return S.inert_mul(st.cinert, cacc) + S.force_cross(st.cvel, S.inert_mul(st.cinert, st.cvel))
 
 
 def _rne(robot, st: S.Stages, qacc=None):
-    m = robot.mjx_model
-    d = st.d
-    if qacc is not None:
-        d = d.replace(qacc=qacc)
-    tau = mjx.rne(m, d, flg_acc=qacc is not None).qfrc_bias
-    return S.to_mixed_rows(st.R_base, tau) if robot.floating_base else tau
+    """(nv,) ``h`` (``qacc=None``) or ``M qacc + h`` for the mixed ``qacc``."""
+    f = _body_forces(robot, st, qacc)
+    return jnp.sum(st.cdof * S.tree_matmul(robot.info.dof_ancestors.T, f), -1)
 
 
 def mass_matrix(robot, state):
@@ -72,10 +83,8 @@ def _check_vec(x, n, what):
 
 
 def _qacc(robot, st, accelerations):
-    a = _check_vec(accelerations, robot.nv, "accelerations")
-    if robot.floating_base:
-        a = a.at[3:6].set(st.R_base.T @ a[3:6])
-    return a.astype(st.qvel.dtype)
+    """The mixed ``nudot`` (nv,), checked and cast (the stages are in mixed coordinates)."""
+    return _check_vec(accelerations, robot.nv, "accelerations").astype(st.dtype)
 
 
 def external_generalized_forces(robot, state, external_wrenches, st=None):
@@ -83,7 +92,7 @@ def external_generalized_forces(robot, state, external_wrenches, st=None):
     from wbc_jax.dynamics.frames import _frame_jacobian
 
     st = st or S.stages(robot, state, velocity=False)
-    total = jnp.zeros((robot.nv,), st.qvel.dtype)
+    total = jnp.zeros((robot.nv,), st.dtype)
     for name, w in (external_wrenches or {}).items():
         fid = robot.frame_id(name)
         w = jnp.asarray(w)
@@ -109,7 +118,7 @@ def inverse_dynamics(robot, state, accelerations, external_wrenches=None):
 def forward_dynamics(robot, state, joint_torques, external_wrenches=None):
     """(nv,) ``nudot = M^-1 ([0; tau] - h + sum_F J_F^T w_F)`` (Cholesky solve)."""
     st = S.stages(robot, state)
-    tau = _check_vec(joint_torques, robot.n_joints, "joint_torques").astype(st.qvel.dtype)
+    tau = _check_vec(joint_torques, robot.n_joints, "joint_torques").astype(st.dtype)
     M = _mass_matrix(robot, st)
     rhs = -_rne(robot, st)
     rhs = rhs.at[robot.nv - robot.n_joints:].add(tau)

@@ -112,15 +112,15 @@ def resolve_contacts(robot, contacts):
 
 def body_wrenches(robot, st, qacc):
     """Net wrench (rate of momentum, gravity included) of every body: (nbody, 6)
-    ``[force; torque about ref]`` with ``ref`` MJX's root subtree CoM, world axes."""
-    dtype = st.qvel.dtype
+    ``[force; torque about ref]`` with ``ref = st.ref`` (the origin of the dynamics stages' frame), world axes."""
+    dtype = st.dtype
     g = robot.mjx_model.opt.gravity.astype(dtype)
     cacc = S.bias_accelerations(robot, st, qacc) + jnp.concatenate([jnp.zeros(3, dtype), -g])
 
     def one(c, a, v):
         return S.inert_mul(c, a) + S.force_cross(v, S.inert_mul(c, v))
 
-    f = jax.vmap(one)(st.d._impl.cinert, cacc, st.d.cvel)  # MJX order [torque; force]
+    f = jax.vmap(one)(st.cinert, cacc, st.cvel)  # MJX order [torque; force]
     return jnp.concatenate([f[:, 3:], f[:, :3]], -1)
 
 
@@ -139,13 +139,13 @@ def ft_parent_on_child_world(robot, st, ft, ref):
         w_world = jnp.concatenate([rot @ w[:3], rot @ w[3:]])
         rows.append(shift(w_world, pos, ref))
     if not rows:
-        return jnp.zeros((0, 6), st.qvel.dtype)
+        return jnp.zeros((0, 6), st.dtype)
     return jnp.stack(rows)
 
 
 def _contact_world(st, rc: _Resolved, dtype):
-    p = st.d.xpos[rc.body] + st.d.xmat[rc.body] @ jnp.asarray(rc.pos, dtype)
-    n = None if rc.normal is None else st.d.xmat[rc.body] @ jnp.asarray(rc.normal, dtype)
+    p = st.xpos[rc.body] + st.xmat[rc.body] @ jnp.asarray(rc.pos, dtype)
+    n = None if rc.normal is None else st.xmat[rc.body] @ jnp.asarray(rc.normal, dtype)
     return p, n
 
 
@@ -184,11 +184,11 @@ def estimate_external_wrenches(robot, state, accelerations, ft_measurements, con
     contacts = tuple(contacts)
     res = resolve_contacts(robot, contacts)
     st = S.stages(robot, state)
-    dtype = st.qvel.dtype
+    dtype = st.dtype
     ft = ft.astype(dtype)
     valid = jnp.all(jnp.isfinite(ft)) & jnp.all(jnp.isfinite(jnp.asarray(accelerations)))
     qacc = _qacc(robot, st, accelerations)
-    ref = st.d.subtree_com[robot.info.root_body]
+    ref = st.ref
     fb = body_wrenches(robot, st, qacc)
     w_ft = ft_parent_on_child_world(robot, st, ft, ref)
     if weights is not None and len(weights) != len(contacts):
@@ -199,7 +199,7 @@ def estimate_external_wrenches(robot, state, accelerations, ft_measurements, con
     residuals, under = [], []
     for k in range(part.n):
         members = part.members(k)
-        p_S = st.d.xpos[int(part.roots[k])]
+        p_S = st.xpos[int(part.roots[k])]
         total = jnp.sum(fb[members], 0)
         # border: + parent-on-child where S is the child side, - where S is the parent side
         sign = (part.ft_child_side == k).astype(float) - (part.ft_parent_side == k).astype(float)

@@ -30,10 +30,10 @@ from wbc_jax.estimation.subtrees import subtree_partition
 
 def _contact_wrenches_at_ref(robot, st, contacts, wrenches, ref):
     res = resolve_contacts(robot, contacts)
-    dtype = st.qvel.dtype
+    dtype = st.dtype
     out = []
     for rc, w in zip(res, wrenches):
-        p = st.d.xpos[rc.body] + st.d.xmat[rc.body] @ jnp.asarray(rc.pos, dtype)
+        p = st.xpos[rc.body] + st.xmat[rc.body] @ jnp.asarray(rc.pos, dtype)
         out.append(shift(w.astype(dtype), p, ref))
     return res, (jnp.stack(out) if out else jnp.zeros((0, 6), dtype))
 
@@ -56,7 +56,7 @@ def internal_wrenches(robot, state, accelerations, ft_measurements, contacts, co
     ft = check_ft_measurements(robot, ft_measurements)
     contact_wrenches = _check_wrenches(contacts, contact_wrenches)
     st = S.stages(robot, state)
-    ref = st.d.subtree_com[robot.info.root_body]
+    ref = st.ref
     fb = body_wrenches(robot, st, _qacc(robot, st, accelerations))
     res, wc = _contact_wrenches_at_ref(robot, st, contacts, contact_wrenches, ref)
     w_ft = ft_parent_on_child_world(robot, st, ft.astype(fb.dtype), ref)
@@ -67,18 +67,18 @@ def internal_wrenches(robot, state, accelerations, ft_measurements, contacts, co
     F = np.array([[Dm[b, pb] for pb in part.ft_parent_body] for b in range(nb)]).reshape(nb, len(part.ft_parent_body))
     W = jnp.asarray(Dm, fb.dtype) @ fb - jnp.asarray(C, fb.dtype) @ wc + jnp.asarray(F, fb.dtype) @ w_ft
     # bodies that are F/T children: the sensor itself
-    return shift(W[1:], ref, st.d.xpos[1:])
+    return shift(W[1:], ref, st.xpos[1:])
 
 
 def _project(robot, st, W_body_origin):
     """Joint torques (n,) from parent-on-body wrenches about body origins (nbody - 1, 6)."""
-    ref = st.d.subtree_com[robot.info.root_body]
-    W = shift(W_body_origin, st.d.xpos[1:], ref)
+    ref = st.ref
+    W = shift(W_body_origin, st.xpos[1:], ref)
     m = robot.mj_model
     dof_body = np.asarray(m.dof_bodyid)
     start = 6 if robot.floating_base else 0
     rows = W[dof_body[start:] - 1]  # (n, 6)
-    cdof = st.d.cdof[start:]
+    cdof = st.cdof[start:]
     return jnp.sum(cdof[:, :3] * rows[:, 3:], -1) + jnp.sum(cdof[:, 3:] * rows[:, :3], -1)
 
 
@@ -109,8 +109,8 @@ def predict_ft(robot, state, accelerations, contacts=(), contact_wrenches=None, 
     contacts = tuple(contacts)
     cw = jnp.zeros((0, 6)) if contact_wrenches is None else _check_wrenches(contacts, contact_wrenches)
     st = S.stages(robot, state)
-    dtype = st.qvel.dtype
-    ref = st.d.subtree_com[robot.info.root_body]
+    dtype = st.dtype
+    ref = st.ref
     fb = body_wrenches(robot, st, _qacc(robot, st, accelerations))
     res, wc = _contact_wrenches_at_ref(robot, st, contacts, cw, ref)
     rows = []

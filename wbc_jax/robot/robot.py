@@ -63,6 +63,170 @@ class FTSensor:
         return -1.0 if self.measure_direction == "child_to_parent" else 1.0
 
 
+def _skew_np(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _quat_to_mat_np(q) -> np.ndarray:
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q, dtype=float))
+    return R.reshape(3, 3)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TreeLevel:
+    """The nodes of one depth of a :class:`KinematicTree`, with the constant parts of their
+    local transforms (parent node frame -> node frame).
+
+    A node with a hinge of angle ``t = q - q0`` about the unit axis ``a`` (node axes) at the
+    anchor ``c`` (node axes) has ``R_local = R0 Rot(a, t) = R0 + sin(t) R0 K + (1 - cos t) R0 K^2``
+    (Rodrigues, ``K = skew(a)``; ``hinge_B = R0 K``, ``hinge_C = R0 K^2``) and
+    ``p_local = p0 + R0 c - R_local c``; a slide of displacement ``t`` along ``a`` has
+    ``R_local = R0`` and ``p_local = p0 + t R0 a``; a node without a joint has ``(R0, p0)``.
+    ``None`` marks a term that no node of this depth has, so that it costs nothing.
+    """
+
+    nodes: np.ndarray  # (n,) node ids
+    parent_rows: Any  # (n,) row of each node's parent among the previous depth's nodes; None: the world
+    R0: np.ndarray  # (n, 3, 3) node axes before its joint, in the parent node's axes
+    p0: np.ndarray  # (n, 3) ``p0 + R0 c`` (the joint anchor) in the parent node's frame
+    hinge_B: Any  # (n, 3, 3) ``R0 K`` (zero without a hinge) or None
+    hinge_C: Any  # (n, 3, 3) ``R0 K^2`` or None
+    anchor: Any  # (n, 3) hinge anchor ``c`` in node axes (zero without one) or None if all zero
+    slide_dir: Any  # (n, 3) ``R0 a`` of slides (zero otherwise) or None
+    q_index: Any  # (n,) index in ``joint_positions`` of the node's joint (0 without one), or None
+    free: bool  # the level is the single free-floating base node
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class KinematicTree:
+    """Static index arrays of the dynamics core (:mod:`wbc_jax.dynamics._stages`).
+
+    The tree has one *node* per joint (a body with several joints is split into a chain of
+    nodes, the last one carrying the body's frame) and one node per body without joints;
+    node 0 is the world. Nodes are grouped by depth (``levels``): the forward kinematics
+    composes all nodes of one depth in one vectorized operation. The concatenation
+    ``[world; levels[0].nodes; levels[1].nodes; ...]`` defines the *rows* that
+    ``body_rows`` and ``dof_rows`` point into.
+
+    Supported joints: one free joint on the root body (the floating base), hinges and
+    slides (any number per body, anchors off the body origin, reference positions ``q0``).
+    Ball joints raise :class:`wbc_jax.errors.ModelError`.
+    """
+
+    floating: bool
+    levels: tuple
+    n_rows: int
+    body_rows: np.ndarray  # (nbody,) row of each body's frame
+    dof_rows: np.ndarray  # (n_joint_dofs,) row of the node of each joint dof (dofs after the base)
+    dof_axis: np.ndarray  # (n_joint_dofs, 3) joint axis in its node's axes
+    dof_anchor: Any  # (n_joint_dofs, 3) hinge anchor in its node's axes, or None if all zero
+    dof_is_hinge: np.ndarray  # (n_joint_dofs,) bool (else slide)
+    velocity_before: np.ndarray  # (nv, nv) P[k, j] = 1 if dof j moves the parent of dof k's node
+    joint_ref: np.ndarray  # (n_joints,) reference positions ``q0`` of the joint coordinates
+
+    @staticmethod
+    def from_mujoco(m: mujoco.MjModel, name: str = "robot") -> "KinematicTree":
+        from wbc_jax.errors import ModelError
+
+        J = mujoco.mjtJoint
+        floating = m.njnt > 0 and int(m.jnt_type[0]) == int(J.mjJNT_FREE)
+        nq0 = 7 if floating else 0
+        # nodes: (parent node, body, joint or -1)
+        node_parent, node_joint, body_last = [-1], [-1], np.zeros(m.nbody, dtype=int)
+        first_of_body = {}  # first node of each body -> body (it carries the body's offset)
+        for b in range(1, m.nbody):
+            first_of_body[len(node_parent)] = b
+            joints = list(range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b])) if m.body_jntnum[b] else []
+            parent = int(body_last[m.body_parentid[b]])
+            for j in joints:
+                t = int(m.jnt_type[j])
+                jname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+                if t == int(J.mjJNT_FREE) and not (j == 0 and b == 1 and len(joints) == 1):
+                    raise ModelError(f"{name}: free joint {jname!r} must be the only joint of the root body")
+                if t == int(J.mjJNT_BALL):
+                    raise ModelError(f"{name}: joint {jname!r} is a ball joint; the dynamics core supports "
+                                     "hinge and slide joints and a free joint on the root body")
+            for j in joints or [-1]:
+                node_parent.append(parent)
+                node_joint.append(j)
+                parent = len(node_parent) - 1
+            body_last[b] = parent
+        nn = len(node_parent)
+        depth = np.zeros(nn, dtype=int)
+        for n in range(1, nn):
+            depth[n] = depth[node_parent[n]] + 1
+
+        row = np.zeros(nn, dtype=int)
+        levels, r = [], 1
+        for d in range(1, int(depth.max()) + 1 if nn > 1 else 1):
+            nodes = np.flatnonzero(depth == d)
+            prev = np.flatnonzero(depth == d - 1)
+            row[nodes] = r + np.arange(len(nodes))
+            r += len(nodes)
+            parent_rows = None if d == 1 else np.array([np.flatnonzero(prev == node_parent[n])[0] for n in nodes])
+            k = len(nodes)
+            R0, p0 = np.tile(np.eye(3), (k, 1, 1)), np.zeros((k, 3))
+            hB, hC, anc, sdir = np.zeros((k, 3, 3)), np.zeros((k, 3, 3)), np.zeros((k, 3)), np.zeros((k, 3))
+            qi = np.zeros(k, dtype=np.int32)
+            has_h = has_s = False
+            free = False
+            for i, n in enumerate(nodes):
+                j = node_joint[n]
+                if n in first_of_body:
+                    b = first_of_body[n]
+                    R0[i], p0[i] = _quat_to_mat_np(m.body_quat[b]), m.body_pos[b]
+                if j < 0:
+                    continue
+                t = int(m.jnt_type[j])
+                if t == int(J.mjJNT_FREE):
+                    free = True
+                    continue
+                a = m.jnt_axis[j] / np.linalg.norm(m.jnt_axis[j])
+                qi[i] = m.jnt_qposadr[j] - nq0
+                if t == int(J.mjJNT_HINGE):
+                    has_h = True
+                    K = _skew_np(a)
+                    hB[i], hC[i] = R0[i] @ K, R0[i] @ K @ K
+                    anc[i] = m.jnt_pos[j]
+                    p0[i] = p0[i] + R0[i] @ m.jnt_pos[j]
+                else:
+                    has_s = True
+                    sdir[i] = R0[i] @ a
+            if free and k != 1:
+                raise ModelError(f"{name}: the free-floating base must be the only body at the top of the tree")
+            levels.append(TreeLevel(
+                nodes=nodes, parent_rows=parent_rows, R0=R0, p0=p0, hinge_B=hB if has_h else None,
+                hinge_C=hC if has_h else None, anchor=anc if np.any(anc) else None, slide_dir=sdir if has_s else None,
+                q_index=qi if (has_h or has_s) else None, free=free))
+
+        # joint dofs (one per hinge/slide), in dof order
+        nb = 6 if floating else 0
+        jdofs = [(int(m.jnt_dofadr[j]), j) for j in range(m.njnt) if int(m.jnt_type[j]) != int(J.mjJNT_FREE)]
+        jdofs.sort()
+        node_of_joint = {j: n for n, j in enumerate(node_joint) if j >= 0}
+        dof_rows = np.array([row[node_of_joint[j]] for _, j in jdofs], dtype=np.int32)
+        axis = np.array([m.jnt_axis[j] / np.linalg.norm(m.jnt_axis[j]) for _, j in jdofs]).reshape(-1, 3)
+        is_h = np.array([int(m.jnt_type[j]) == int(J.mjJNT_HINGE) for _, j in jdofs], dtype=bool)
+        anchor = np.array([m.jnt_pos[j] if h else np.zeros(3) for (_, j), h in zip(jdofs, is_h)]).reshape(-1, 3)
+
+        # dofs moving each node (the base's six move every node below it)
+        moves = np.zeros((nn, m.nv))
+        for n in range(1, nn):
+            moves[n] = moves[node_parent[n]]
+            j = node_joint[n]
+            if j >= 0:
+                moves[n, m.jnt_dofadr[j]:m.jnt_dofadr[j] + (6 if int(m.jnt_type[j]) == int(J.mjJNT_FREE) else 1)] = 1
+        before = np.zeros((m.nv, m.nv))
+        if floating:
+            before[3:6, 0:3] = 1  # base rotation dofs: the base-origin velocity precedes them
+        for k, (dof, j) in enumerate(jdofs):
+            before[dof] = moves[node_parent[node_of_joint[j]]]
+        return KinematicTree(floating=floating, levels=tuple(levels), n_rows=nn, body_rows=row[body_last],
+                             dof_rows=dof_rows, dof_axis=axis, dof_anchor=anchor if np.any(anchor) else None,
+                             dof_is_hinge=is_h, velocity_before=before, joint_ref=np.array(m.qpos0[nq0:]))
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class RobotInfo:
     """Static (hashable by identity) metadata of a robot. Not traced."""
@@ -82,6 +246,7 @@ class RobotInfo:
     root_body: int
     descendants: np.ndarray = None  # (nbody, nbody) D[b, i] = 1 if body i is b or below b
     mjx_treedef: Any = None  # tree structure of the MJX model (its static part)
+    tree: Any = None  # KinematicTree, built from mj_model (index arrays of the dynamics core)
 
     def frame_id(self, name: str) -> int:
         try:
@@ -91,6 +256,8 @@ class RobotInfo:
 
     def __post_init__(self):
         object.__setattr__(self, "_frame_index", {n: i for i, n in enumerate(self.frame_names)})
+        if self.mj_model is not None and not isinstance(self.tree, KinematicTree):
+            object.__setattr__(self, "tree", KinematicTree.from_mujoco(self.mj_model, self.name))
 
 
 @dataclasses.dataclass(frozen=True)
