@@ -1,12 +1,29 @@
 """Paper §4.4, first experiment: balancing on both feet while the CoM follows eq. 18.
 
     python -m experiments.double_support --out DIR [--duration 24] [--batch 1] [--mass-error 0.0]
-                                         [--ft-noise 0.0] [--float32]
+                                         [--ft-noise 0.0] [--ft-noise-torque T] [--float32]
+                                         [--actuation ideal|motor] [--motor-params FILE]
+                                         [--true-motor-seed N] [--true-motor-spread 0.3]
+                                         [--true-motor-params FILE] [--torque-ks plant|K]
+                                         [--delay-compensation]
 
 The CoM reference is ``x_d(t) = x_0 + A sin(2 pi f_r t)`` along the transverse (world y)
 axis with A = 0.02 m, f_r = 0.15 Hz, starting after 1 s of settling; the posture is held at
 the home posture. Writes ``DIR/metrics.json`` and ``DIR/double_support.png`` (the analogues of
 the paper's Figures 7 and 8: feet forces and CoM over time; feet CoP within the foot outlines).
+
+Actuation (``--actuation``): ``ideal`` (default) delivers the desired joint torques;
+``motor`` closes the loop through the motors (:class:`experiments.closed_loop.MotorActuation`):
+the controller estimates the joint torques from the six F/T readings (their noise,
+``--ft-noise`` N on the forces and ``--ft-noise-torque`` N m on the torques, reaches it
+through the estimator), runs eq. 4 with its coefficients (``--motor-params FILE``, a
+parameter file of :mod:`wbc_jax.actuation.parameters`; default the nominal ones) and sends
+voltages; the plant's *true* coefficients are the nominal ones times independent factors
+uniform in ``[1 - spread, 1 + spread]`` drawn from ``--true-motor-seed`` (default seed 0,
+spread 0.3), or those of ``--true-motor-params FILE``; they are written to
+``DIR/true_motor_parameters.json`` (the controller's to ``DIR/controller_motor_parameters.json``).
+``--torque-ks``: the controller's sign smoothing of eq. 4, ``plant`` (default: the plant's own,
+from :func:`wbc_jax.actuation.stable_plant_k_s`) or a number in s/rad.
 
 Metrics (evaluation window: 3 reference periods after settling, or what the run has):
 ``com_rms_error_m`` [x, y, z] RMS of CoM minus reference; ``min_cop_margin_m`` smallest signed
@@ -14,7 +31,14 @@ distance of either foot's CoP to its sole-polygon border over the whole run (pos
 from the plant's contact forces); ``max_friction_cone_violation`` largest
 ``|f_t| - mu f_n`` (N, 0 when inside) of either foot's net contact force; ``fell`` base
 height dropped by more than 0.1 m; ``control_rate_hz``, ``sim_rate_hz``;
-``sim_seconds_per_wall_second`` of the batched rollout after compilation; ``batch``.
+``sim_seconds_per_wall_second`` of the batched rollout after compilation; ``batch``;
+``torque_tracking_rms_Nm`` RMS over the joints and the control steps of the window of the
+plant's true joint torque (mean over each control period) minus the desired one (ideal
+actuation: only the actuator range clipping and the implicit damping step remain);
+``torque_estimation_rms_Nm`` (motor actuation; ``null`` otherwise) the same for the
+controller's F/T-based estimate minus the true joint torque at the instant of the readings;
+``torque_tracking_rms_by_joint_Nm``; ``actuation``; with the motor actuation also
+``estimate_ok_fraction``, ``actuation_ok_fraction``, ``voltage_saturated_fraction``.
 """
 
 from __future__ import annotations
@@ -66,51 +90,152 @@ def polygon_margin(v, p):
     return -d.max(-1)
 
 
-def run(args):
-    if not args.float32:
-        jax.config.update("jax_enable_x64", True)
+def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_error=0.0, ft_noise=0.0,
+          ft_noise_torque=None, dtype=jnp.float64):
+    """Everything a double-support rollout needs: ``dict(robot, plant, params, cfg, qpos0,
+    centres, polygons)``; ``robot`` is the controller's model (masses scaled by
+    ``1 + mass_error``), the plant keeps the true one. F/T noise std: ``ft_noise`` (N) on the
+    forces and ``ft_noise_torque`` (N m; default ``ft_noise``) on the torques of every sensor."""
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, compile_and_run, default_params, make_plant, rollout
-    from wbc_jax.dynamics import total_mass
+    from experiments.closed_loop import LoopConfig, default_params, make_plant
 
-    dtype = jnp.float32 if args.float32 else jnp.float64
-    robot = wbc_jax.load_robot(args.robot, scene="flat")
+    robot = wbc_jax.load_robot(robot_name, scene="flat")
     plant = make_plant(robot.mj_model)
-    if args.mass_error:
-        robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + args.mass_error))
+    if mass_error:
+        robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + mass_error))
     robot = robot.astype(dtype)
     polys, centres = sole_polygons(robot)
     qpos0 = robot.mj_model.key_qpos[0]
     q_des = qpos0[7:]
-    cfg = LoopConfig(duration=args.duration)
-    params = default_params(robot, q_des, dtype=dtype, ft_noise=jnp.full(6, args.ft_noise, dtype))
-    batch = args.batch
-    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    cfg = LoopConfig(duration=duration)
+    ftt = ft_noise if ft_noise_torque is None else ft_noise_torque
+    params = default_params(robot, q_des, dtype=dtype, ft_noise=jnp.asarray([ft_noise] * 3 + [ftt] * 3, dtype))
+    return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres, polygons=polys)
 
-    def one(key):
-        return rollout(robot, plant, params, cfg, qpos0, key, sole_centres=centres)
 
-    logs, t_compile, t_run = compile_and_run(jax.vmap(one), keys)
-    logs = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], logs)  # robot 0 for the metrics
+def evaluation_window(t, cfg):
+    period = 1.0 / 0.15
+    return (t >= cfg.settle) & (t <= cfg.settle + 3 * period)
+
+
+def torque_metrics(logs, window, joint_names):
+    """``torque_tracking_rms_Nm``, ``torque_tracking_rms_by_joint_Nm``, ``torque_estimation_rms_Nm``
+    (``None`` without an estimate) over the control steps ``window`` of one robot's logs."""
+    e = np.asarray(logs["tau_applied"])[window] - np.asarray(logs["tau"])[window]
+    out = dict(torque_tracking_rms_Nm=float(np.sqrt(np.mean(e ** 2))),
+               torque_tracking_rms_by_joint_Nm=dict(zip(joint_names, np.sqrt(np.mean(e ** 2, 0)).tolist())),
+               torque_estimation_rms_Nm=None)
+    if "tau_hat" in logs:
+        r = np.asarray(logs["tau_hat"])[window] - np.asarray(logs["tau_applied_at_sample"])[window]
+        out["torque_estimation_rms_Nm"] = float(np.sqrt(np.mean(r ** 2)))
+    return out
+
+
+def evaluate(logs, cfg, polys, joint_names):
+    """Metrics of one robot's logs (NumPy arrays, time first): the experiment's keys of the
+    module doc that come from the logs."""
     t = logs["t"]
     period = 1.0 / 0.15
-    window = (t >= cfg.settle) & (t <= cfg.settle + 3 * period)
+    window = evaluation_window(t, cfg)
     err = logs["com"] - logs["com_des"]
     com_rms = np.sqrt(np.mean(err[window] ** 2, axis=0))
     cop, fn_, viol = foot_cops(logs)
     margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
     fell = bool(logs["base_height"].min() < logs["base_height"][0] - 0.1)
+    out = dict(com_rms_error_m=com_rms.tolist(), min_cop_margin_m=float(margins.min()),
+               max_friction_cone_violation=float(max(0.0, viol.max())), min_normal_force_N=float(fn_.min()),
+               fell=fell, evaluation_window_s=[float(cfg.settle), float(min(t[-1], cfg.settle + 3 * period))],
+               tsid_ok_fraction=float(np.mean(logs["tsid_ok"])))
+    out.update(torque_metrics(logs, window, joint_names))
+    if "voltage" in logs:
+        out.update(estimate_ok_fraction=float(np.mean(logs["estimate_ok"])),
+                   actuation_ok_fraction=float(np.mean(logs["actuation_ok"])),
+                   voltage_saturated_fraction=float(np.mean(np.abs(logs["voltage"]) >= 1.0 - 1e-9)))
+    return out, cop
+
+
+def motor_actuation_from_args(args, e, out: Path):
+    """The :class:`~experiments.closed_loop.MotorActuation` of the command-line options; writes
+    the true and the controller's coefficients to ``out``. A bad parameter file (another robot,
+    missing motors, unidentified coefficients, not a parameter file) stops the command here,
+    before anything is compiled, with the file's error message (exit status 1)."""
+    from wbc_jax.actuation import ParameterFileError
+
+    try:
+        return _motor_actuation_from_args(args, e, out)
+    except ParameterFileError as err:
+        raise SystemExit(f"error: {err}") from err
+
+
+def _motor_actuation_from_args(args, e, out: Path):
+    from experiments.closed_loop import make_motor_actuation, true_motor_coefficients
+    from wbc_jax.actuation import icub_transmission, save_motor_parameters
+
+    robot, dtype = e["robot"], e["params"].q_des.dtype
+    tr = icub_transmission(robot, dtype=dtype)
+    if args.true_motor_params:
+        true, origin = args.true_motor_params, {"file": str(args.true_motor_params)}
+    else:
+        true = true_motor_coefficients(tr, args.true_motor_seed, args.true_motor_spread, dtype)
+        origin = {"seed": args.true_motor_seed, "spread": args.true_motor_spread,
+                  "distribution": "nominal x independent U[1 - spread, 1 + spread] per coefficient, "
+                                  "jax.random.PRNGKey(seed)"}
+    k_s = args.torque_ks if args.torque_ks == "plant" else float(args.torque_ks)
+    act = make_motor_actuation(robot, e["plant"], e["cfg"], args.motor_params, true, k_s=k_s,
+                               delay_compensation=args.delay_compensation, sole_centres=e["centres"],
+                               arm_points=e.get("arm_points"), qpos=e["qpos0"], dtype=dtype)
+    out.mkdir(parents=True, exist_ok=True)
+    save_motor_parameters(out / "true_motor_parameters.json", robot, tr, act.true_coeffs, transmission=tr,
+                          extra={"true_plant": origin, "plant_k_s": np.asarray(act.plant_k_s).tolist()})
+    save_motor_parameters(out / "controller_motor_parameters.json", robot, tr, act.coeffs, transmission=tr,
+                          extra={"source": str(args.motor_params) if args.motor_params else "nominal"})
+    return act
+
+
+def run(args):
+    if not args.float32:
+        jax.config.update("jax_enable_x64", True)
+    from experiments.closed_loop import compile_and_run, rollout
+    from wbc_jax.dynamics import total_mass
+
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
+              ft_noise_torque=args.ft_noise_torque, dtype=dtype)
+    robot, plant, params, cfg, qpos0, centres, polys = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0",
+                                                                        "centres", "polygons"))
+    out = Path(args.out)
+    extra = {}
+    if args.actuation == "motor":
+        actuation = motor_actuation_from_args(args, e, out)
+        extra = dict(motor_params=str(args.motor_params) if args.motor_params else "nominal",
+                     true_motor_seed=None if args.true_motor_params else args.true_motor_seed,
+                     true_motor_spread=None if args.true_motor_params else args.true_motor_spread,
+                     true_motor_params=str(args.true_motor_params) if args.true_motor_params else None,
+                     torque_ks=args.torque_ks, delay_compensation=bool(args.delay_compensation))
+    else:
+        from experiments.closed_loop import ideal_actuation as actuation
+    batch = args.batch
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+
+    def one(key):
+        return rollout(robot, plant, params, cfg, qpos0, key, actuation=actuation, sole_centres=centres)
+
+    logs, t_compile, t_run = compile_and_run(jax.vmap(one), keys)
+    logs = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], logs)  # robot 0 for the metrics
+    t = logs["t"]
+    ev, cop = evaluate(logs, cfg, polys, robot.joint_names)
     metrics = dict(
-        com_rms_error_m=com_rms.tolist(), min_cop_margin_m=float(margins.min()),
-        max_friction_cone_violation=float(max(0.0, viol.max())), min_normal_force_N=float(fn_.min()), fell=fell,
-        control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, duration_s=cfg.duration,
-        evaluation_window_s=[float(cfg.settle), float(min(t[-1], cfg.settle + 3 * period))],
+        com_rms_error_m=ev["com_rms_error_m"], min_cop_margin_m=ev["min_cop_margin_m"],
+        max_friction_cone_violation=ev["max_friction_cone_violation"], min_normal_force_N=ev["min_normal_force_N"],
+        fell=ev["fell"], control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, duration_s=cfg.duration,
+        evaluation_window_s=ev["evaluation_window_s"],
         batch=batch, compile_s=t_compile, run_s=t_run, sim_seconds_per_wall_second=batch * cfg.duration / t_run,
-        tsid_ok_fraction=float(np.mean(logs["tsid_ok"])), mass_error=args.mass_error, ft_noise=args.ft_noise,
+        tsid_ok_fraction=ev["tsid_ok_fraction"], mass_error=args.mass_error, ft_noise=args.ft_noise,
         controller_mass_kg=float(total_mass(robot)), device=jax.devices()[0].device_kind, jax=jax.__version__,
         dtype=str(jnp.dtype(dtype)),
     )
-    out = Path(args.out)
+    metrics.update(actuation=args.actuation, ft_noise_torque=float(params.ft_noise[3]),
+                   **{k: v for k, v in ev.items() if k not in metrics}, **extra)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
@@ -157,6 +282,23 @@ def plot_feet_cop(ax, cop, polys, title):
     ax.legend(fontsize=7)
 
 
+def add_actuation_arguments(ap):
+    """The ``--actuation`` options (shared with :mod:`experiments.four_contacts`)."""
+    ap.add_argument("--actuation", choices=("ideal", "motor"), default="ideal",
+                    help="ideal joint torques, or voltages through the motor model (eq. 3-4)")
+    ap.add_argument("--motor-params", default=None,
+                    help="the controller's motor-parameter file (JSON); default: nominal coefficients")
+    ap.add_argument("--true-motor-seed", type=int, default=0,
+                    help="seed of the plant's true coefficients (nominal x U[1-spread, 1+spread])")
+    ap.add_argument("--true-motor-spread", type=float, default=0.3)
+    ap.add_argument("--true-motor-params", default=None, help="the plant's true coefficients from a file instead")
+    ap.add_argument("--torque-ks", default="plant", help="eq. 4 sign smoothing k_s: 'plant' or a number (s/rad)")
+    ap.add_argument("--delay-compensation", action="store_true",
+                    help="PI error against the previous period's tau_d (the one the measured torque answers)")
+    ap.add_argument("--ft-noise-torque", type=float, default=None,
+                    help="F/T torque noise std (N m); default: the --ft-noise value")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="results/double_support")
@@ -164,8 +306,9 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=1.0 + 3 / 0.15 + 0.5)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--mass-error", type=float, default=0.0, help="controller model masses scaled by 1 + this")
-    ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N and Nm)")
+    ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N, and N m unless --ft-noise-torque)")
     ap.add_argument("--float32", action="store_true")
+    add_actuation_arguments(ap)
     return run(ap.parse_args(argv))
 
 

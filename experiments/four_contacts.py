@@ -1,6 +1,8 @@
 """Paper §4.4, second experiment: four non-coplanar contacts (both feet and both forearms).
 
     python -m experiments.four_contacts --out DIR [--duration 8] [--arm-force 2] [--mass-error 0.0]
+                                        [--ft-noise 0.0] [--ft-noise-torque T] [--actuation ideal|motor]
+                                        [--motor-params FILE] [--true-motor-seed N] ...
 
 The CoM reference is held at its initial position; the posture reference ramps (from
 0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.12 rad, which
@@ -15,7 +17,10 @@ order), ``arm_force_rel_error`` (worst ``|f_n - f_d| / f_d`` over both arms from
 each arm's first contact to the end, plant contact forces), ``feet_cop_shift_m`` (largest
 displacement of either foot's mean CoP between the 0.5 s before the first arm contact and the
 last 0.5 s), ``arm_force_N`` (mean normal force of each arm over its regulated window),
-``contact_times_s``.
+``contact_times_s``; ``actuation``, ``torque_tracking_rms_Nm`` and ``torque_estimation_rms_Nm``
+over the whole run (the actuation options and these keys are those of
+:mod:`experiments.double_support`; with ``--actuation motor`` the estimator adds each arm's
+point contact while the FSM has it).
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.double_support import foot_cops, plot_feet_cop, polygon_margin, sole_polygons
+from experiments.double_support import (add_actuation_arguments, foot_cops, plot_feet_cop, polygon_margin,
+                                        sole_polygons, torque_metrics)
 
 ELBOW_DELTA = -0.25
 
@@ -55,7 +61,7 @@ def arm_points(robot, qpos):
 
 
 def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_error=0.0, ft_noise=0.0,
-          start_elbow_delta=0.0, posture_ramp=(0.5, 2.0), dtype=jnp.float64):
+          start_elbow_delta=0.0, posture_ramp=(0.5, 2.0), dtype=jnp.float64, ft_noise_torque=None):
     """Everything a four-contact rollout needs: ``dict(robot, plant, params, cfg, qpos0,
     centres, arm_points, polygons)``; ``robot`` is the controller's model (masses scaled by
     ``1 + mass_error``), the plant keeps the true one. ``start_elbow_delta`` starts the robot
@@ -78,17 +84,20 @@ def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_erro
     q_target[7:] = q_end
     cfg = LoopConfig(duration=duration, arms=True, settle=1e9, t_switch=0.2)  # CoM held; S1 -> S2 at 0.2 s
     params = default_params(robot, q_home, dtype=dtype, q_des_end=jnp.asarray(q_end, dtype),
-                            arm_force=jnp.asarray(arm_force, dtype), ft_noise=jnp.full(6, ft_noise, dtype),
+                            arm_force=jnp.asarray(arm_force, dtype),
+                            ft_noise=jnp.asarray([ft_noise] * 3 + [ft_noise if ft_noise_torque is None
+                                                                   else ft_noise_torque] * 3, dtype),
                             posture_ramp=jnp.asarray(posture_ramp, dtype))
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres,
                 arm_points=arm_points(robot, q_target), polygons=polys)
 
 
-def simulate(e, key):
-    """One rollout of a :func:`setup` dict."""
-    from experiments.closed_loop import rollout
+def simulate(e, key, actuation=None):
+    """One rollout of a :func:`setup` dict (``actuation``: default the ideal one)."""
+    from experiments.closed_loop import ideal_actuation, rollout
 
-    return rollout(e["robot"], e["plant"], e["params"], e["cfg"], e["qpos0"], key, sole_centres=e["centres"],
+    return rollout(e["robot"], e["plant"], e["params"], e["cfg"], e["qpos0"], key,
+                   actuation=ideal_actuation if actuation is None else actuation, sole_centres=e["centres"],
                    arm_points=e["arm_points"])
 
 
@@ -104,9 +113,19 @@ def run(args):
     from wbc_jax.control import fsm as FSM
 
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
-              ft_noise=args.ft_noise)
+              ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque)
     cfg, polys = e["cfg"], e["polygons"]
-    logs, t_compile, t_run = compile_and_run(lambda key: simulate(e, key), jax.random.PRNGKey(0))
+    out = Path(args.out)
+    actuation, extra = None, {}
+    if args.actuation == "motor":
+        from experiments.double_support import motor_actuation_from_args
+
+        actuation = motor_actuation_from_args(args, e, out)
+        extra = dict(motor_params=str(args.motor_params) if args.motor_params else "nominal",
+                     true_motor_seed=None if args.true_motor_params else args.true_motor_seed,
+                     true_motor_params=str(args.true_motor_params) if args.true_motor_params else None,
+                     torque_ks=args.torque_ks, delay_compensation=bool(args.delay_compensation))
+    logs, t_compile, t_run = compile_and_run(lambda key: simulate(e, key, actuation), jax.random.PRNGKey(0))
     logs = jax.tree_util.tree_map(np.asarray, logs)
     t = logs["t"]
     fsm = logs["fsm"]
@@ -143,7 +162,11 @@ def run(args):
         tsid_ok_fraction=float(np.mean(logs["tsid_ok"])), mass_error=args.mass_error, ft_noise=args.ft_noise,
         device=jax.devices()[0].device_kind, jax=jax.__version__,
     )
-    out = Path(args.out)
+    metrics.update(actuation=args.actuation, ft_noise_torque=float(e["params"].ft_noise[3]),
+                   **torque_metrics(logs, np.ones(t.shape, bool), e["robot"].joint_names), **extra)
+    if "voltage" in logs:
+        metrics.update(estimate_ok_fraction=float(np.mean(logs["estimate_ok"])),
+                       actuation_ok_fraction=float(np.mean(logs["actuation_ok"])))
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
@@ -182,7 +205,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=8.0)
     ap.add_argument("--arm-force", type=float, default=2.0, help="regulated normal force f_d of each arm (N)")
     ap.add_argument("--mass-error", type=float, default=0.0)
-    ap.add_argument("--ft-noise", type=float, default=0.0)
+    ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N, and N m unless --ft-noise-torque)")
+    add_actuation_arguments(ap)
     return run(ap.parse_args(argv))
 
 
