@@ -17,7 +17,7 @@ DEFAULT_ROBOT = "iCubGazeboV2_5"
 
 
 def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base: bool = True,
-               locked_joints=None, scene: str = "flat") -> Robot:
+               locked_joints=None, scene: str = "flat", parameters: str | os.PathLike | None = None) -> Robot:
     """Load a robot.
 
     Args:
@@ -28,6 +28,12 @@ def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base
       floating_base: URDF only: add a free joint on the root link.
       locked_joints: URDF only: ``{joint_or_group: angle}`` or names to lock at 0.
       scene: URDF only: ``"none"``, ``"flat"`` (ground) or ``"table"``.
+      parameters: an inertial-parameter file (:mod:`identification.parameter_file`, e.g. from
+        ``python -m identification.inertial``): the robot's ``inertial_params`` (used by every
+        dynamics, estimation and control function) are those of the file. A file for another
+        robot, or whose bodies differ from the model's, or with physically inconsistent bodies,
+        is refused. ``robot.mj_model`` keeps the model's own values (write the parameters into
+        a simulator model with :func:`wbc_jax.robot.mujoco_inertials_from_parameters`).
     """
     p = Path(name_or_path)
     if p.suffix.lower() in (".xml", ".mjcf"):
@@ -39,13 +45,22 @@ def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base
             m = mujoco.MjModel.from_xml_path(str(p))
         except ValueError as e:
             raise ModelError(f"{p}: MuJoCo cannot load it: {e}") from e
-        return robot_from_mujoco(m, name=p.stem, source=str(p))
-    import models
+        robot = robot_from_mujoco(m, name=p.stem, source=str(p))
+    else:
+        import models
 
-    xml = models.generate(name_or_path, floating_base=floating_base, locked_joints=locked_joints, scene=scene)
-    m = mujoco.MjModel.from_xml_string(xml)
-    return robot_from_mujoco(m, name=m.names[:m.names.index(b"\0")].decode() or str(name_or_path),
-                             source=str(name_or_path))
+        xml = models.generate(name_or_path, floating_base=floating_base, locked_joints=locked_joints, scene=scene)
+        m = mujoco.MjModel.from_xml_string(xml)
+        robot = robot_from_mujoco(m, name=m.names[:m.names.index(b"\0")].decode() or str(name_or_path),
+                                  source=str(name_or_path))
+    if parameters is None:
+        return robot
+    # the file format lives with the identification code that writes it (imported lazily; the
+    # reader depends only on NumPy and wbc_jax.errors)
+    from identification.parameter_file import load_inertial_parameters
+
+    pi = load_inertial_parameters(parameters, robot)
+    return robot.with_inertial_parameters(jnp.asarray(pi, dtype=robot.inertial_params.dtype))
 
 
 def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") -> Robot:
