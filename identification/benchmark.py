@@ -254,9 +254,9 @@ def run(samples=10000, trajectories=10, held_out=2, blocks=("ft",), seed=0, reco
         res["contact_wrench_estimation"] = {
             "random_states": contact_estimation_errors(robot, true, three, cases=contact_cases, noise=noise,
                                                        seed=seed + 3),
-            "held_out_excitation": contact_estimation_on_trajectories(robot, plant, X.add_noise(
-                ds.select(slice(n_fit, None)), X.NoiseModel(0, 0, 0, 0, 0, 0, 0, 0)), three, contact_cases, noise,
-                seed + 4)}
+            # exact kinematics of the held-out samples, noisy F/T readings
+            "held_out_excitation": contact_estimation_on_trajectories(robot, plant, ds.select(slice(n_fit, None)),
+                                                                      three, contact_cases, noise, seed + 4)}
     return res
 
 

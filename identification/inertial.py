@@ -120,7 +120,8 @@ from wbc_jax.errors import WbcError
 
 __all__ = ["REQUIRED_KEYS", "OPTIONAL_KEYS", "DatasetError", "ExcitationError", "InertialDataset", "save_dataset",
            "load_dataset", "joint_accelerations_from_time", "PreparedData", "prepare_dataset", "RegressorStats",
-           "regressor_statistics", "limit_blas_threads", "BaseFit", "fit_least_squares", "fit_base_gradient", "pseudo_inertia",
+           "regressor_statistics", "limit_blas_threads", "BaseFit", "fit_least_squares", "fit_base_gradient",
+           "pseudo_inertia",
            "parameters_from_pseudo_inertia", "log_cholesky_from_parameters", "parameters_from_log_cholesky",
            "log_det_divergence", "physical_objective", "PhysicalFit", "fit_physical", "predict_measurements",
            "InertialFit", "identify", "write_parameters", "main"]
@@ -596,8 +597,8 @@ def limit_blas_threads(n=1) -> list:
             lib = ctypes.CDLL(path)
         except OSError:
             continue
-        for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
-                    "openblas_set_num_threads"):
+        for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                    "openblas_set_num_threads64_", "openblas_set_num_threads"):
             fn = getattr(lib, sym, None)
             if fn is not None:
                 fn(int(n))
@@ -707,10 +708,10 @@ def fit_least_squares(stats: RegressorStats, base, rcond=1e-7) -> BaseFit:
         bodies = sorted({names[j].split(".")[0] for j in involved})
         raise ExcitationError(
             f"rank-deficient excitation: {weak.size} of the {base.n_base} base parameters ({stats.condition} "
-            f"condition, blocks {list(stats.blocks)}) are not determined by the data (singular values below {rcond:g} of the "
-            f"largest{'; zero columns' if dead.size else ''}); the least-excited combinations involve the bodies "
-            f"{bodies}: move the joints that carry them, with more varied "
-            f"positions, velocities and accelerations")
+            f"condition, blocks {list(stats.blocks)}) are not determined by the data (singular values below "
+            f"{rcond:g} of the largest{'; zero columns' if dead.size else ''}); the least-excited combinations "
+            f"involve the bodies {bodies}: move the joints that carry them, with more varied positions, velocities "
+            f"and accelerations")
     theta = Vt.T @ ((U.T @ r) / s)
     pi_b = theta / ds
     res = A @ pi_b - r
@@ -834,8 +835,12 @@ def log_cholesky_from_parameters(pi):
     L = jnp.linalg.cholesky(J[..., rev, :][..., :, rev])
     U = L[..., rev, :][..., :, rev]
     theta = jnp.concatenate([jnp.log(jnp.diagonal(U, axis1=-2, axis2=-1)), U[..., _UPPER[0], _UPPER[1]]], -1)
-    if not isinstance(theta, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(theta))):
-        bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(theta)).reshape(-1, 10), axis=1))
+    try:
+        values = np.asarray(theta)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return theta  # traced: NaN marks an inconsistent body
+    if not np.all(np.isfinite(values)):
+        bad = np.flatnonzero(~np.all(np.isfinite(values).reshape(-1, 10), axis=1))
         raise IdentificationError(f"parameters of bodies (rows) {bad.tolist()} are not strictly physically consistent "
                                   f"(pseudo-inertia not positive definite): no log-Cholesky coordinates")
     return theta

@@ -440,7 +440,8 @@ def test_command_line_and_load_robot(tmp_path, icub, sim, cad, capsys):
     bad = json.loads(out.read_text())
     bad["bodies"]["chest"]["m"] = -1.0
     (tmp_path / "bad.json").write_text(json.dumps(bad))
-    with pytest.raises(PF.InertialParameterFileError, match=r"physically inconsistent parameters for bodies \['chest'\]"):
+    with pytest.raises(PF.InertialParameterFileError,
+                       match=r"physically inconsistent parameters for bodies \['chest'\]"):
         PF.load_inertial_parameters(tmp_path / "bad.json", icub)
     assert PF.load_inertial_parameters(tmp_path / "bad.json", icub, require_physical=False)[11, 0] == -1.0
     # bad input on the command line: status 2, a message, no output written
@@ -512,7 +513,8 @@ def test_bad_datasets(tmp_path, icub, sim):
     fixed = I.prepare_dataset(icub, imu, condition="fixed")
     assert fixed.condition == "fixed" and np.all(np.asarray(fixed.states.base_velocity) == 0)
     with pytest.raises(I.DatasetError, match="condition 'fixed' but the base moves"):
-        I.prepare_dataset(icub, dataclasses.replace(ds, base_velocity=np.ones_like(ds.base_velocity)), condition="fixed")
+        I.prepare_dataset(icub, dataclasses.replace(ds, base_velocity=np.ones_like(ds.base_velocity)),
+                          condition="fixed")
     # too few samples: the number needed is given (F/T only, pole: 172 base parameters / 36 rows)
     with pytest.raises(I.DatasetError, match="3 samples x 36 measured rows = 108 equations for 172 base parameters .* "
                                              "at least 5 samples are needed"):
