@@ -37,15 +37,13 @@ names bodies it does not have.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from wbc_jax.errors import WbcError
+from wbc_jax._jsonfile import read_json, write_json_atomic
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "PARAMETER_NAMES", "InertialParameterFileError", "RobotMismatchError",
            "physical_consistency", "save_inertial_parameters", "read_inertial_parameters",
@@ -129,38 +127,12 @@ def save_inertial_parameters(path, robot, pi, body_names=None, extra=None) -> Pa
                                                               if cons["mass"][i] > 0 else None),
                            "physically_consistent": bool(cons["consistent"][i])}
                        for i, n in enumerate(names)}}
-    for k, v in (extra or {}).items():
-        if k in doc:
-            raise InertialParameterFileError(f"extra entry {k!r} would overwrite a reserved entry")
-        doc[k] = v
-    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_json_atomic(path, doc, InertialParameterFileError, extra)
 
 
 def read_inertial_parameters(path) -> dict:
     """The validated content of a parameter file (the dict of the module doc)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InertialParameterFileError(f"inertial-parameter file not found: {path}") from None
-    except OSError as e:
-        raise InertialParameterFileError(f"cannot read inertial-parameter file {path}: {e}") from e
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InertialParameterFileError(f"{path}: not valid JSON ({e})") from e
+    path, doc = read_json(path, "inertial-parameter file", InertialParameterFileError)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise InertialParameterFileError(f"{path}: not an inertial-parameter file (expected \"format\": {FORMAT!r}, "

@@ -32,10 +32,7 @@ failed write never leaves a truncated file in place of a good one.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -44,6 +41,7 @@ import numpy as np
 from wbc_jax.actuation.errors import (MissingMotorsError, ParameterFileError, RobotMismatchError,
                                       UnidentifiedCoefficientError)
 from wbc_jax.actuation.motor import COEFFICIENT_NAMES, MotorCoefficients
+from wbc_jax._jsonfile import read_json, write_json_atomic
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "VOLTAGE_UNIT", "save_motor_parameters", "read_motor_parameters",
            "load_motor_parameters"]
@@ -116,38 +114,12 @@ def save_motor_parameters(path, robot, motor_names, coeffs, *, unidentified=None
     if transmission is not None and transmission.groups:
         doc["transmission"] = {g.name: g.as_dict() for g in transmission.groups}
     doc["motors"] = motors
-    for k, v in (extra or {}).items():
-        if k in doc:
-            raise ParameterFileError(f"extra entry {k!r} would overwrite a reserved entry")
-        doc[k] = v
-    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_json_atomic(path, doc, ParameterFileError, extra)
 
 
 def read_motor_parameters(path) -> dict:
     """The validated content of a parameter file (a dict as in the module doc)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ParameterFileError(f"motor-parameter file not found: {path}") from None
-    except OSError as e:
-        raise ParameterFileError(f"cannot read motor-parameter file {path}: {e}") from e
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ParameterFileError(f"{path}: not valid JSON ({e})") from e
+    path, doc = read_json(path, "motor-parameter file", ParameterFileError)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ParameterFileError(f"{path}: not a motor-parameter file (expected \"format\": {FORMAT!r}, got "
                                  f"{doc.get('format') if isinstance(doc, dict) else type(doc).__name__!r})")
