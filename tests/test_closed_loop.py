@@ -46,11 +46,14 @@ def test_batched_rollout_over_gains(setup):
     fz = np.asarray(logs["foot_wrench_world"])[:, -1, :, 2].sum(-1)
     weight = 9.81 * float(wbc_jax.dynamics.total_mass(robot))
     assert np.all(np.abs(fz - weight) < 0.1 * weight)
-    # different gains give different torques; robot 0 of the batch equals a single rollout
+    # different gains give different torques; each robot's rollout is its own: the same robots in
+    # another order (robot 0 in the other vmapped chunk and lane) give the same logs, permuted.
+    # (That a lax.map rollout equals the unbatched one: tests/test_sweep.py, metrics vs full logs.)
     assert np.ptp(tau[:, -1, 0]) > 0
-    single = jax.jit(lambda p, k: rollout(robot, plant, p, cfg, qpos0, k, sole_centres=centres))(
-        jax.tree_util.tree_map(lambda x: x[0], params), keys[0])
-    np.testing.assert_allclose(np.asarray(single["tau"]), tau[0], rtol=1e-6, atol=1e-6)
+    perm = np.roll(np.arange(BATCH), CHUNK + 3)
+    again = run(jax.tree_util.tree_map(lambda x: x[perm], params), keys[perm])  # same shapes: no recompile
+    np.testing.assert_allclose(np.asarray(again["tau"]), tau[perm], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(again["base_height"]), h[perm], rtol=1e-9, atol=1e-9)
 
 
 def test_bad_controller_input_is_caught_at_build_time(setup):

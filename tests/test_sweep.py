@@ -100,9 +100,17 @@ def logs_fn():
 
     d = S.normalize_design(_design(), size=SIZE)
     base = S._base(d)
-    run = jax.jit(lambda p, k: rollout_logs(base, p, k))
-    return d, base, lambda p, r: jax.tree_util.tree_map(
-        np.asarray, run(p, jax.random.fold_in(jax.random.PRNGKey(d["seed"]), r)))
+    fn = jax.jit(lambda p, k: rollout_logs(base, p, k))
+    compiled = {}
+
+    def run(p, r):
+        key = jax.random.fold_in(jax.random.PRNGKey(d["seed"]), r)
+        if not compiled:  # the sweep's fast-compile options (about 20 % less compilation on a CPU)
+            compiled["c"] = fn.lower(p, key).compile(
+                compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
+        return jax.tree_util.tree_map(np.asarray, compiled["c"](p, key))
+
+    return d, base, run
 
 
 def test_metrics_match_the_full_logs(ref, logs_fn):
@@ -192,14 +200,31 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
     _same(_results(out), ref[2], exact=False)
 
 
-def test_chunk_too_large_for_memory_is_split(ref, tmp_path):
+def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
+    """A micro-batch whose compiled program needs more than 80 % of the memory limit is halved
+    before it runs. The memory of micro-batch 2 is reported without compiling it (twice that of
+    micro-batch 1, the compiled reference's, from XLA's memory analysis): its compilation would
+    take minutes on a CPU, and what is tested is the runner's decision."""
     man = json.loads((ref[0] / "manifest.json").read_text())
     need_1 = man["runs"][0]["memory_bytes_per_device"][f"1x{CHUNK}"]
+    assert need_1 > 0
+    real = S.Runner.compiled
+    asked = []
+
+    def compiled(self, micro, local_n):
+        asked.append(micro)
+        if micro == 1:
+            return real(self, micro, local_n)
+        self.memory[(micro, local_n)] = 2 * need_1
+        return None, None, 2 * need_1  # never run: the runner splits first
+
+    monkeypatch.setattr(S.Runner, "compiled", compiled)
     out = tmp_path / "split"
     S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=2, memory_limit=need_1 / 0.8 * 1.001,
                 fast_compile=True, quiet=True)
     run = json.loads((out / "manifest.json").read_text())["runs"][0]
-    assert run["splits"] and run["splits"][0]["micro"] == 2 and run["splits"][0]["bytes"] > need_1
+    assert asked[:2] == [2, 1] and set(asked) == {1, 2}
+    assert run["splits"] and run["splits"][0]["micro"] == 2 and run["splits"][0]["bytes"] == 2 * need_1
     assert json.loads((out / "chunks" / "chunk_000000.json").read_text())["micro_batch"] == 1
     _same(_results(out), ref[2])
 
