@@ -69,7 +69,7 @@ def run(args):
     params = default_params(robot, qpos0[7:], dtype=dtype)
     cfg = LoopConfig()
     m = plant.mjx_model
-    d0 = mjx.forward(m, mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype)))
+    d0 = jax.jit(mjx.forward)(m, mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype)))  # not eager
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
     com0 = jnp.asarray(np.asarray(d0.subtree_com[1]), dtype)
     tau0 = jnp.zeros(robot.n_joints, dtype)

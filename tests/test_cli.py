@@ -36,6 +36,12 @@ TINY = {
     ("identify", "simulate-dataset"): ["--simulator", "prescribed"],  # no MJX compilation
     ("identify", "simulate-log"): ["--duration", "10"],
     ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation"],
+    ("run", "actuation-study"): ["--duration", "0.05", "--log-duration", "4"],
+    ("run", "estimation-noise"): ["--cases", "6"],
+    ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
+    ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
+                                  "--contact-cases", "4"],
+    ("bench", "loop-components"): ["--batch", "1"],
 }
 SUBCOMMANDS = [("models", "list"), ("models", "build"), ("models", "inspect"), ("run", "double-support"),
                ("run", "four-contacts"), ("run", "counterexample"), ("run", "actuation-study"),
@@ -82,6 +88,8 @@ JOBS = {  # name: the examples it runs, in order, in one process
     "identify": [("identify", "simulate-dataset"), ("identify", "inertial"), ("identify", "simulate-log"),
                  ("identify", "motors")],
     "counterexample": [("run", "counterexample")],
+    "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "closed-loop"),
+                ("bench", "identification"), ("run", "actuation-study")],
 }
 RUNNER = ("import sys, json\nfrom wbc_jax.cli import main\nfor argv in json.loads(sys.argv[1]):\n"
           "    code = main(argv)\n    print('EXIT', code, flush=True)\n    if code:\n        sys.exit(code)\n")
@@ -229,6 +237,42 @@ def test_bench_dynamics_example():
     doc = json.loads((folder / "dynamics_benchmark.json").read_text())
     assert [r["batch"] for r in doc["results"]] == [1] and doc["results"][0]["bundle_samples_per_s"] > 0
     assert _run_record(folder)["options"]["batch"] == [1]
+
+
+def _out(argv):
+    return Path(argv[argv.index("--out") + 1])
+
+
+def test_study_and_benchmark_examples():
+    """The examples of run estimation-noise / actuation-study and bench loop-components /
+    closed-loop / identification, each at a tiny size: every one exits 0 and leaves its files."""
+    code, argvs, log = job("studies")
+    assert code == 0 and log.count("EXIT 0") == 5, log[-3000:]
+    noise, loopc, closed, ident, act = (_out(a) for a in argvs)
+    m = json.loads((noise / "metrics.json").read_text())
+    assert m["force_error_N"]["median"] > 0 and np.isfinite(m["force_error_N"]["median"])
+    assert _run_record(noise)["options"]["cases"] == 6
+    rows = json.loads((loopc / "loop_components.json").read_text())["rows"]
+    cases = {r["case"] for r in rows}
+    assert {"plant_step", "control_step"} <= cases and all(r["batch"] == 1 for r in rows)
+    assert all(r["ms_per_call"] > 0 for r in rows if r["case"] in ("plant_step", "control_step"))
+    rows = json.loads((closed / "closed_loop_benchmark.json").read_text())["rows"]
+    assert [r["batch"] for r in rows] == [1] and rows[0]["duration_s"] == pytest.approx(0.02)
+    assert rows[0]["sim_seconds_per_wall_second"] > 0 and rows[0]["fell_fraction"] == 0.0
+    doc = json.loads((ident / "inertial_benchmark.json").read_text())
+    assert doc["dataset"]["samples"] == 300 and doc["dataset"]["trajectories"] == 2
+    assert 0 < doc["base_parameters"]["n_base"] < doc["base_parameters"]["n_parameters"]
+    assert doc["held_out_ft"] and "contact_wrench_estimation" in doc
+    assert _run_record(ident)["options"]["samples"] == 300
+    doc = json.loads((act / "actuation_study.json").read_text())
+    assert {"a_true", "b_nominal", "c_fitted"} <= set(doc["rows"]) and doc["duration_s"] == pytest.approx(0.05)
+    assert not any(r["fell"] for r in doc["rows"].values())
+    assert doc["rows"]["a_true"]["coefficient_error"]["max"] == 0.0
+    assert doc["rows"]["b_nominal"]["coefficient_error"]["max"] > 0.0
+    table = (act / "actuation_study.md").read_text()
+    assert all(doc["labels"][r] in table for r in doc["rows"])
+    for folder in (loopc, closed, act):
+        _run_record(folder)
 
 
 @pytest.mark.parametrize("name", ["double-support", "four-contacts"])
