@@ -180,7 +180,7 @@ def contact_estimation_on_trajectories(robot, plant, held, models, cases=200, no
 
 
 def run(samples=10000, trajectories=10, held_out=2, blocks=("ft",), seed=0, record_every=10, contact_cases=200,
-        robot_name="iCubGazeboV2_5"):
+        robot_name="iCubGazeboV2_5", simulator="mjx"):
     jax.config.update("jax_enable_x64", True)
     import wbc_jax
     from identification import base_parameters as BP
@@ -197,8 +197,14 @@ def run(samples=10000, trajectories=10, held_out=2, blocks=("ft",), seed=0, reco
     per = int(np.ceil(samples / trajectories))
     duration = per * dt
     ex = [X.random_fourier_excitation(robot, seed=seed * 1000 + k) for k in range(trajectories + held_out)]
-    _log(f"simulating {len(ex)} trajectories of {duration:.1f} s in MJX")
-    ds, t_sim = _timed(X.simulate_excitation, plant, ex, duration, record_every)
+    if simulator == "mjx":
+        _log(f"simulating {len(ex)} trajectories of {duration:.1f} s in MJX")
+        ds, t_sim = _timed(X.simulate_excitation, plant, ex, duration, record_every)
+    elif simulator == "prescribed":
+        _log(f"inverse dynamics (MuJoCo C) along {len(ex)} prescribed trajectories of {duration:.1f} s")
+        ds, t_sim = _timed(X.prescribed_motion_dataset, plant, ex, duration, record_every)
+    else:
+        raise ValueError(f"simulator {simulator!r}: 'mjx' or 'prescribed'")
     _log(f"simulated in {t_sim:.1f} s; fitting")
     noise = X.NoiseModel()
     noisy = X.add_noise(ds, noise, seed=seed + 2)
@@ -208,7 +214,7 @@ def run(samples=10000, trajectories=10, held_out=2, blocks=("ft",), seed=0, reco
                       "machine": platform.machine(), "jax": jax.__version__, "mujoco": mujoco.__version__},
            "dataset": {"samples": train.n_samples, "held_out_samples": held.n_samples, "trajectories": trajectories,
                        "held_out_trajectories": held_out, "record_rate_hz": 1.0 / dt, "duration_s": duration,
-                       "condition": "fixed (pole)", "blocks": list(blocks),
+                       "condition": "fixed (pole)", "blocks": list(blocks), "simulator": simulator,
                        "noise": {k: float(v) for k, v in noise.__dict__.items()},
                        "simulation_wall_s_incl_compile": t_sim}}
     data, t_prep = _timed(I.prepare_dataset, robot, train, blocks=blocks, noise=noise)
@@ -306,10 +312,13 @@ def main(argv=None):
     ap.add_argument("--blocks", default="ft", help="comma-separated measurement blocks to fit")
     ap.add_argument("--contact-cases", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--simulator", choices=("mjx", "prescribed"), default="mjx",
+                    help="mjx (default): the plant tracks the excitation in MJX; prescribed: the exact excitation "
+                         "motion, F/T from MuJoCo C inverse dynamics (no compilation; F/T blocks only)")
     ap.add_argument("--out", default="results/inertial_benchmark.json")
     a = ap.parse_args(argv)
     res = run(a.samples, a.trajectories, a.held_out, tuple(b for b in a.blocks.split(",") if b), a.seed,
-              contact_cases=a.contact_cases, robot_name=a.robot)
+              contact_cases=a.contact_cases, robot_name=a.robot, simulator=a.simulator)
     print(table(res))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

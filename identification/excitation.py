@@ -455,3 +455,40 @@ def add_noise(dataset, noise: NoiseModel = NoiseModel(), seed=0):
         joint_accelerations=noisy(ds.joint_accelerations, noise.joint_acceleration),
         ft_measurements=noisy(ds.ft_measurements, noise.ft_std()),
         generalized_forces=noisy(ds.generalized_forces, noise.generalized_force_std(n)))
+
+
+def prescribed_motion_dataset(plant, excitations, duration, record_every=10, gap=1.0):
+    """An F/T dataset of the pole ``plant`` moving exactly along ``excitations`` (no tracking
+    controller, no compilation): joint positions, velocities and accelerations from the Fourier
+    series, the F/T readings from MuJoCo C's inverse dynamics (``mj_inverse``) at each sample.
+    Same layout as :func:`simulate_excitation` without the generalized forces."""
+    from identification.inertial import InertialDataset
+    from wbc_jax.estimation import ft_from_mujoco
+
+    m, fixed, robot = plant.mj_model, plant.fixed_robot, plant.robot
+    d = mujoco.MjData(m)
+    dt = float(m.opt.timestep) * record_every
+    n = int(round(duration / float(m.opt.timestep))) // record_every
+    if n < 1:
+        raise ValueError(f"duration {duration} s is shorter than one sample ({dt:g} s)")
+    t_one = np.arange(n) * dt
+    ft_order = [fixed.ft_sensor_names.index(s) for s in robot.ft_sensor_names]
+    Q, QD, QDD, FT, T = [], [], [], [], []
+    for k, e in enumerate(excitations):
+        q, qd, qdd = (np.asarray(x) for x in e.evaluate(t_one))
+        to_fixed = [e.joint_names.index(j) for j in fixed.joint_names]
+        to_robot = [e.joint_names.index(j) for j in robot.joint_names]
+        for i in range(n):
+            d.qpos[:], d.qvel[:], d.qacc[:] = q[i, to_fixed], qd[i, to_fixed], qdd[i, to_fixed]
+            mujoco.mj_inverse(m, d)
+            FT.append(np.asarray(ft_from_mujoco(fixed, d))[ft_order])
+        Q.append(q[:, to_robot]), QD.append(qd[:, to_robot]), QDD.append(qdd[:, to_robot])
+        T.append(t_one + k * (t_one[-1] + dt + gap))
+    N = n * len(excitations)
+    pos, quat = (np.asarray(x, np.float64) for x in plant.base_pose)
+    return InertialDataset(time=np.concatenate(T), joint_names=tuple(robot.joint_names),
+                           joint_positions=np.concatenate(Q), joint_velocities=np.concatenate(QD),
+                           joint_accelerations=np.concatenate(QDD), base_position=np.tile(pos, (N, 1)),
+                           base_quaternion=np.tile(quat, (N, 1)), base_velocity=np.zeros((N, 6)),
+                           base_acceleration=np.zeros((N, 6)), ft_sensor_names=tuple(robot.ft_sensor_names),
+                           ft_measurements=np.stack(FT))

@@ -40,7 +40,7 @@ TINY = {
     ("run", "estimation-noise"): ["--cases", "6"],
     ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
-                                  "--contact-cases", "4"],
+                                  "--contact-cases", "4", "--simulator", "prescribed"],  # no MJX compilation
     ("bench", "loop-components"): ["--batch", "1"],
 }
 SUBCOMMANDS = [("models", "list"), ("models", "build"), ("models", "inspect"), ("run", "double-support"),
@@ -261,6 +261,7 @@ def test_study_and_benchmark_examples():
     assert rows[0]["sim_seconds_per_wall_second"] > 0 and rows[0]["fell_fraction"] == 0.0
     doc = json.loads((ident / "inertial_benchmark.json").read_text())
     assert doc["dataset"]["samples"] == 300 and doc["dataset"]["trajectories"] == 2
+    assert doc["dataset"]["simulator"] == "prescribed"
     assert 0 < doc["base_parameters"]["n_base"] < doc["base_parameters"]["n_parameters"]
     assert doc["held_out_ft"] and "contact_wrench_estimation" in doc
     assert _run_record(ident)["options"]["samples"] == 300

@@ -531,43 +531,14 @@ def _identify_simulate_dataset(args, argv):
 
 
 def prescribed_motion_dataset(plant, excitations, duration, record_every=10, gap=1.0):
-    """An F/T dataset of the pole ``plant`` moving exactly along ``excitations`` (no tracking
-    controller): joint positions, velocities and accelerations from the Fourier series, the F/T
-    readings from MuJoCo C's inverse dynamics (``mj_inverse``) at each sample. Same layout as
-    :func:`identification.excitation.simulate_excitation` without the generalized forces."""
-    import mujoco
-    import numpy as np
+    """:func:`identification.excitation.prescribed_motion_dataset`; a too short ``--duration`` is
+    a usage error."""
+    from identification import excitation as X
 
-    from identification.inertial import InertialDataset
-    from wbc_jax.estimation import ft_from_mujoco
-
-    m, fixed, robot = plant.mj_model, plant.fixed_robot, plant.robot
-    d = mujoco.MjData(m)
-    dt = float(m.opt.timestep) * record_every
-    n = int(round(duration / float(m.opt.timestep))) // record_every
-    if n < 1:
-        raise CliError(f"--duration {duration} is shorter than one sample", EXIT_USAGE)
-    t_one = np.arange(n) * dt
-    ft_order = [fixed.ft_sensor_names.index(s) for s in robot.ft_sensor_names]
-    Q, QD, QDD, FT, T = [], [], [], [], []
-    for k, e in enumerate(excitations):
-        q, qd, qdd = (np.asarray(x) for x in e.evaluate(t_one))
-        to_fixed = [e.joint_names.index(j) for j in fixed.joint_names]
-        to_robot = [e.joint_names.index(j) for j in robot.joint_names]
-        for i in range(n):
-            d.qpos[:], d.qvel[:], d.qacc[:] = q[i, to_fixed], qd[i, to_fixed], qdd[i, to_fixed]
-            mujoco.mj_inverse(m, d)
-            FT.append(np.asarray(ft_from_mujoco(fixed, d))[ft_order])
-        Q.append(q[:, to_robot]), QD.append(qd[:, to_robot]), QDD.append(qdd[:, to_robot])
-        T.append(t_one + k * (t_one[-1] + dt + gap))
-    N = n * len(excitations)
-    pos, quat = (np.asarray(x, np.float64) for x in plant.base_pose)
-    return InertialDataset(time=np.concatenate(T), joint_names=tuple(robot.joint_names),
-                           joint_positions=np.concatenate(Q), joint_velocities=np.concatenate(QD),
-                           joint_accelerations=np.concatenate(QDD), base_position=np.tile(pos, (N, 1)),
-                           base_quaternion=np.tile(quat, (N, 1)), base_velocity=np.zeros((N, 6)),
-                           base_acceleration=np.zeros((N, 6)), ft_sensor_names=tuple(robot.ft_sensor_names),
-                           ft_measurements=np.stack(FT))
+    try:
+        return X.prescribed_motion_dataset(plant, excitations, duration, record_every, gap)
+    except ValueError as e:
+        raise CliError(f"--duration: {e}", EXIT_USAGE) from None
 
 
 def _identify_inertial(args, argv):
@@ -708,7 +679,7 @@ def _bench_identification(args, argv):
 
         fwd = ["--robot", args.robot, "--samples", str(args.samples), "--trajectories", str(args.trajectories),
                "--held-out", str(args.held_out), "--contact-cases", str(args.contact_cases), "--seed", str(args.seed),
-               "--out", str(out / "inertial_benchmark.json")]
+               "--simulator", args.simulator, "--out", str(out / "inertial_benchmark.json")]
         return _call_main(benchmark.main, fwd), {"results": "inertial_benchmark.json"}
 
     return _run_recorded(out, argv, args, job)
@@ -973,6 +944,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectories", type=int, default=10)
     p.add_argument("--held-out", type=int, default=2)
     p.add_argument("--contact-cases", type=int, default=200)
+    p.add_argument("--simulator", choices=("mjx", "prescribed"), default="mjx",
+                   help="mjx (default): the plant tracks the excitation in MJX; prescribed: the exact excitation "
+                        "motion, F/T from MuJoCo C inverse dynamics (no compilation)")
     _add_common(p, "results/bench_identification", batch=False, precisions=("float64",))
     p.set_defaults(func=_bench_identification)
     p = bs.add_parser("loop-components", help="where the closed loop's time goes (plant, controller, SVDs)",
