@@ -23,7 +23,7 @@ rollout runs the rows, each with other controller coefficients:
   stall torque, the plant's own sign smoothing, white noise of ``--velocity-noise`` rad/s on
   the joint velocities and ``--torque-noise-frac`` times the stall torque (N m) on the joint
   torques; least squares with the torque-noise bias correction
-  (:func:`identification.motors.fit_motor_log`), written to ``DIR/PARAMS.json`` and loaded
+  (:func:`identification.motors.fit_motor_log`), written to ``DIR/fitted_motor_parameters.json`` and loaded
   back through :func:`experiments.closed_loop.make_motor_actuation`.
 
 ``--diagnostics`` adds rows that take the true coefficients apart from one change each, to
@@ -67,7 +67,7 @@ LOG_KEYS = ("t", "com", "com_des", "tau", "tau_applied", "tau_hat", "voltage", "
 def simulated_fit(out: Path, robot, tr, true, plant_k_s, *, log_duration=60.0, velocity_noise=0.01,
                   torque_noise_frac=0.01, seed=0):
     """Simulate the excitation log of the true plant, fit it, write ``motor_log.npz`` and
-    ``PARAMS.json`` to ``out``; returns ``(params_path, fit, noise)``."""
+    ``fitted_motor_parameters.json`` to ``out``; returns ``(params_path, fit, noise)``."""
     from identification import motors as IM
     from wbc_jax.actuation import nominal_coefficients
 
@@ -84,7 +84,7 @@ def simulated_fit(out: Path, robot, tr, true, plant_k_s, *, log_duration=60.0, v
     noise = {"velocity_std_rad_s": velocity_noise, "torque_std_frac_of_stall": torque_noise_frac,
              "torque_std_N_m": dict(zip(tr.joint_names, sigma_tau.tolist())), "samples": int(t.size),
              "duration_s": log_duration, "sign_smoothing_k_s": k_s.tolist()}
-    params = IM.write_parameters(out / "PARAMS.json", fit, robot.name, tr,
+    params = IM.write_parameters(out / "fitted_motor_parameters.json", fit, robot.name, tr,
                                  extra={"log": str(log_path), "torque_noise_std": "bias-corrected", "noise": noise})
     return params, fit, noise
 

@@ -270,6 +270,7 @@ def test_study_and_benchmark_examples():
     assert not any(r["fell"] for r in doc["rows"].values())
     assert doc["rows"]["a_true"]["coefficient_error"]["max"] == 0.0
     assert doc["rows"]["b_nominal"]["coefficient_error"]["max"] > 0.0
+    assert (act / "true_motor_parameters.json").is_file() and (act / "fitted_motor_parameters.json").is_file()
     table = (act / "actuation_study.md").read_text()
     assert all(doc["labels"][r] in table for r in doc["rows"])
     for folder in (loopc, closed, act):
