@@ -697,6 +697,11 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     return logs
 
 
+# XLA:CPU options for short horizons, where compilation dominates: backend optimizations off
+# (about 20 % less compilation of a closed loop on a CPU; the compiled loop runs slower)
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
 def compile_and_run(fn, *args):
     """``(outputs, compile_s, run_s)`` of ``jax.jit(fn)(*args)``, compilation timed apart."""
     import time

@@ -592,9 +592,10 @@ class Runner:
                                    out_specs=PS("batch"), check_vma=False), in_shardings=(sh, sh), out_shardings=sh)
         args = ({k: jax.ShapeDtypeStruct((n,), dt, sharding=sh) for k in PARAMETERS},
                 jax.ShapeDtypeStruct((n,), np.int32, sharding=sh))
+        from experiments.closed_loop import FAST_COMPILE_OPTIONS
+
         t0 = time.perf_counter()
-        opts = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True} \
-            if self.fast_compile and self.platform == "cpu" else None
+        opts = FAST_COMPILE_OPTIONS if self.fast_compile and self.platform == "cpu" else None
         c = fn.lower(*args).compile(compiler_options=opts) if opts else fn.lower(*args).compile()
         dt_c = time.perf_counter() - t0
         self.compile_s += dt_c

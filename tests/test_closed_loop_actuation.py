@@ -22,15 +22,12 @@ import numpy as np
 import pytest
 
 import wbc_jax
-from experiments.closed_loop import LoopConfig, make_motor_actuation, rollout, true_motor_coefficients
+from experiments.closed_loop import (FAST_COMPILE_OPTIONS, LoopConfig, make_motor_actuation, rollout,
+                                     true_motor_coefficients)
 from experiments.double_support import setup as ds_setup
 from wbc_jax import actuation as A
 
 DURATION = 0.3
-
-
-# the horizon is short, so compilation dominates: XLA's backend optimizations are turned off
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def simulate_rows(duration=DURATION):
@@ -49,7 +46,7 @@ def simulate_rows(duration=DURATION):
     key = jax.random.PRNGKey(0)
     run = jax.jit(jax.vmap(lambda a: rollout(robot, e["plant"], e["params"], cfg, e["qpos0"], key, actuation=a,
                                              sole_centres=e["centres"])))
-    logs = run.lower(acts).compile(FAST_COMPILE)(acts)
+    logs = run.lower(acts).compile(FAST_COMPILE_OPTIONS)(acts)  # short horizon: compilation dominates
     logs = jax.tree_util.tree_map(np.asarray, logs)
     return dict(e, cfg=cfg, tr=tr, true=true, act=act, logs=logs)
 

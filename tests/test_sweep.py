@@ -96,6 +96,7 @@ def test_bad_designs_are_refused(design, size, error, match, tmp_path):
 @pytest.fixture(scope="module")
 def logs_fn():
     """The full-log rollout of a parameter row of the reference design (jitted once)."""
+    from experiments.closed_loop import FAST_COMPILE_OPTIONS
     from experiments.sweep_loop import rollout_logs
 
     d = S.normalize_design(_design(), size=SIZE)
@@ -106,8 +107,7 @@ def logs_fn():
     def run(p, r):
         key = jax.random.fold_in(jax.random.PRNGKey(d["seed"]), r)
         if not compiled:  # the sweep's fast-compile options (about 20 % less compilation on a CPU)
-            compiled["c"] = fn.lower(p, key).compile(
-                compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True})
+            compiled["c"] = fn.lower(p, key).compile(compiler_options=FAST_COMPILE_OPTIONS)
         return jax.tree_util.tree_map(np.asarray, compiled["c"](p, key))
 
     return d, base, run
