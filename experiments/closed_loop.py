@@ -37,6 +37,7 @@ import numpy as np
 from mujoco import mjx
 
 from wbc_jax import RobotState
+from wbc_jax._precision import full_float32_matmuls
 from wbc_jax.control import distribution as DIST
 from wbc_jax.control import fsm as FSM
 from wbc_jax.control import momentum as MOM
@@ -589,6 +590,7 @@ def initial_hold(robot, cfg: LoopConfig, q0):
     return q0, QP.cold_start(sz["n"], sz["m"], dtype)
 
 
+@full_float32_matmuls
 def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos0, key,
             actuation=ideal_actuation, sole_centres=None, arm_points=None, *, reducer=None, disturbance=None,
             ft_bias=None):

@@ -136,12 +136,16 @@ def main(argv=None):
         p = build_b(st)
         t_solve = _median_time(solve_b, (p,), args.repeats)
         t_step = _median_time(step_b, (st,), args.repeats)
-        solved = float(np.mean(np.asarray(solve_b(p)[1]) == QP.SOLVED))
+        status = np.asarray(solve_b(p)[1])
+        solved = float(np.mean(status == QP.SOLVED))
+        counts = {name: int(np.sum(status == code)) for code, name in QP.STATUS_NAMES.items()}
         row = dict(batch=B, solve_us_per_call=1e6 * t_solve, solve_us_per_robot=1e6 * t_solve / B,
-                   step_us_per_call=1e6 * t_step, step_us_per_robot=1e6 * t_step / B, solved_fraction=solved)
+                   step_us_per_call=1e6 * t_step, step_us_per_robot=1e6 * t_step / B, solved_fraction=solved,
+                   status_counts=counts)
         rows.append(row)
         print(f"{B:>6} {row['solve_us_per_call']:>14.1f} {row['solve_us_per_robot']:>15.3f} "
-              f"{row['step_us_per_call']:>13.1f} {row['step_us_per_robot']:>14.3f} {solved:>7.3f}")
+              f"{row['step_us_per_call']:>13.1f} {row['step_us_per_robot']:>14.3f} {solved:>7.3f}  "
+              + " ".join(f"{k} {v}" for k, v in counts.items() if v))
     out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
                rows=rows, device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                jax=jax.__version__)

@@ -6,6 +6,7 @@ function is compiled once per file (module-level ``jax.jit`` of fixed shapes).
 """
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -189,3 +190,26 @@ def test_shape_errors():
     with pytest.raises(ShapeError, match="C must have shape"):
         solve_qp(H, g, A, b, C, d[:1])
     assert isinstance(QPWarmStart(np.zeros(4), np.zeros(2)), tuple)
+
+
+def _dot_precisions(jaxpr):
+    """The precision of every dot_general in a jaxpr, sub-jaxprs (loops, custom rules) included."""
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append(eqn.params["precision"])
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            out += _dot_precisions(sub)
+    return out
+
+
+def test_float32_products_are_full_precision_forward_and_backward():
+    """On GPUs the default float32 product is TensorFloat-32 (10-bit mantissa), too coarse for the
+    interior point's float32 tolerance; the solver asks for full float32 products explicitly, in
+    its solve and in its backward pass, whatever the caller's default."""
+    pr = [jnp.asarray(a, jnp.float32) for a in problem(10, n=6, p=2, m=4)]
+    loss = lambda g: jnp.sum(solve_qp(pr[0], g, *pr[2:]).x)  # noqa: E731
+    with jax.default_matmul_precision("bfloat16"):  # a caller's coarse default must not leak in
+        for jaxpr in (jax.make_jaxpr(loss)(pr[1]), jax.make_jaxpr(jax.grad(loss))(pr[1])):
+            precisions = _dot_precisions(jaxpr.jaxpr)
+            assert precisions and all(p == (jax.lax.Precision.HIGHEST,) * 2 for p in precisions), set(precisions)

@@ -95,6 +95,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 
+from wbc_jax._precision import full_float32_matmuls
 from wbc_jax.errors import ShapeError
 
 __all__ = ["SOLVED", "MAX_ITER", "INFEASIBLE", "BAD_INPUT", "STATUS_NAMES", "QPResult", "QPWarmStart", "solve_qp",
@@ -231,6 +232,7 @@ def _ipm(Q, c, G, h, tol):
     return body, converged
 
 
+@full_float32_matmuls
 def _forward(H, g, A, b, C, d, warm, iters, tol, nullspace=None):
     dtype = jnp.result_type(H, g, A, b, C, d)
     H, g, A, b, C, d = (x.astype(dtype) for x in (H, g, A, b, C, d))
@@ -391,6 +393,7 @@ def _solve_fwd(H, g, A, b, C, d, warm, nullspace, iters, tol):
     return res, (H, A, C, d, res, warm, nullspace)
 
 
+@full_float32_matmuls
 def _solve_bwd(iters, tol, saved, cot):
     H, A, C, d, res, warm, nullspace = saved
     dtype = res.x.dtype
