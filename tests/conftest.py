@@ -1,6 +1,13 @@
 import os
+from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+# One persistent compilation cache for the test session: the xdist workers and every example they
+# start in a subprocess (which inherit the environment) share their compiled programs.
+os.environ.setdefault("WBC_JAX_TEST_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".pytest_cache"
+                                                     / "jax_compilation"))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["WBC_JAX_TEST_JAX_CACHE"])
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import jax  # noqa: E402
 import mujoco  # noqa: E402
@@ -115,3 +122,23 @@ class _Jitted:
 
 
 jitted = _Jitted()
+
+
+def run_notebook(path, results, monkeypatch):
+    """Execute a notebook at reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``) reading the ``wbc-jax``
+    outputs under ``results``; fails on any cell's error."""
+    import os
+    from pathlib import Path
+
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    root = Path(__file__).resolve().parent.parent
+    monkeypatch.setenv("WBC_JAX_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("WBC_JAX_RESULTS", str(results))
+    monkeypatch.setenv("PYTHONPATH", str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(path, as_version=4)
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}
+                            ).execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
+    assert not errors, errors[0].get("evalue")

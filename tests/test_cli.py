@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import run_notebook
+
 from wbc_jax import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -406,10 +408,10 @@ def test_notebooks_are_stored_without_outputs():
                 assert c.get("outputs") == [] and c.get("execution_count") is None, p.name
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if "sweep" not in p.stem], ids=lambda p: p.stem)
 def test_notebook_runs(path, monkeypatch):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
+    """Each notebook at reduced size on the examples' results (the sweep study's notebook runs in
+    tests/test_sweep.py, on the reference sweep)."""
     if "paper" in path.stem:
         for name in ("double-support", "four-contacts"):
             code, _, log = closed_loop_run(name)
@@ -418,12 +420,4 @@ def test_notebook_runs(path, monkeypatch):
         assert job("identify")[0] == 0
     if "counterexample" in path.stem:
         assert job("counterexample")[0] == 0
-    monkeypatch.setenv("WBC_JAX_NOTEBOOK_SMALL", "1")
-    monkeypatch.setenv("WBC_JAX_RESULTS", str(SHARED))
-    monkeypatch.setenv("PYTHONPATH", str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    nb = nbformat.read(path, as_version=4)
-    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}
-                            ).execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
-    assert not errors
+    run_notebook(path, SHARED, monkeypatch)

@@ -8,6 +8,7 @@ the sweep module's cache and, across processes, JAX's persistent compilation cac
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -184,8 +185,15 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
            str(out), "--chunk", str(CHUNK), "--micro-batch", "1", "--fast-compile", "--pause-after-chunk", "30"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     rec = out / "chunks" / "chunk_000000.json"
+
+    def recorded():  # the chunk's file and its manifest entry: the process is in its pause then
+        try:
+            return rec.exists() and json.loads((out / "manifest.json").read_text())["runs"][0]["chunks_computed"]
+        except (OSError, ValueError, KeyError, IndexError):
+            return False
+
     t0 = time.time()
-    while not rec.exists() and proc.poll() is None and time.time() - t0 < 600:
+    while not recorded() and proc.poll() is None and time.time() - t0 < 600:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     log = proc.communicate()[0].decode()
@@ -255,3 +263,14 @@ def test_summary_and_plots(ref):
     assert (out / "success_map.png").stat().st_size > 0 and (out / "com_error_map.png").stat().st_size > 0
     assert s["fragile_table"].count("\n") == 2 + min(10, SIZE) - 1
     assert np.array_equal(cols["index"], np.arange(SIZE))
+
+
+def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
+    """notebooks/05_sweep_study.ipynb on this sweep's folder (as ``RESULTS/sweep``): it reads the
+    summary, the columns and the maps, and checks the metric means against the summary."""
+    from tests.conftest import run_notebook
+
+    shutil.copytree(ref[0], tmp_path / "sweep")
+    before = sorted(p.name for p in (tmp_path / "sweep").rglob("*"))
+    run_notebook(ROOT / "notebooks" / "05_sweep_study.ipynb", tmp_path, monkeypatch)
+    assert sorted(p.name for p in (tmp_path / "sweep").rglob("*")) == before  # read, not recomputed

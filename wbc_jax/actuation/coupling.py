@@ -55,6 +55,8 @@ class CouplingError(WbcError, ValueError):
 def torso_coupling(r=ICUB_PULLEY_r, R=ICUB_PULLEY_R, dtype=None):
     """``T`` (3, 3) of eq. 5, ``qdot = T thetadot`` with ``q = (yaw, roll, pitch)``,
     ``theta = (0B4M0, 0B3M0, 0B3M1)``; ``r``, ``R`` in m (traced: differentiable)."""
+    if dtype is not None:  # float64 asked without x64: float32, what JAX gives, without its warning
+        dtype = jax.dtypes.canonicalize_dtype(dtype)
     r, R = jnp.asarray(r, dtype), jnp.asarray(R, dtype)
     a = r / R
     one, z = jnp.ones_like(a), jnp.zeros_like(a)
