@@ -266,11 +266,21 @@ def test_summary_and_plots(ref):
 
 
 def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
-    """notebooks/05_sweep_study.ipynb on this sweep's folder (as ``RESULTS/sweep``): it reads the
-    summary, the columns and the maps, and checks the metric means against the summary."""
+    """``wbc-jax sweep`` and notebooks/05_sweep_study.ipynb on a copy of this sweep's folder (as
+    ``RESULTS/sweep``): the command resumes the finished sweep without computing; the notebook
+    reads the summary, the columns and the maps, and checks the metric means against the summary."""
     from tests.conftest import run_notebook
 
+    from wbc_jax import cli
+
     shutil.copytree(ref[0], tmp_path / "sweep")
-    before = sorted(p.name for p in (tmp_path / "sweep").rglob("*"))
+    # `wbc-jax sweep` with the reference's design on the finished folder: it resumes, computes nothing
+    (tmp_path / "design.json").write_text(json.dumps(_design()))
+    assert cli.main(["sweep", "--design", str(tmp_path / "design.json"), "--size", str(SIZE), "--chunk", str(CHUNK),
+                     "--micro-batch", "1", "--fast-compile", "--no-plots", "--out", str(tmp_path / "sweep")]) == 0
+    runs = json.loads((tmp_path / "sweep" / "manifest.json").read_text())["runs"]
+    assert len(runs) == 2 and runs[-1]["chunks_computed"] == []
+    _same(_results(tmp_path / "sweep"), ref[2])
+    before = sorted(p.name for p in (tmp_path / "sweep").rglob("*"))  # (the command added its run.json)
     run_notebook(ROOT / "notebooks" / "05_sweep_study.ipynb", tmp_path, monkeypatch)
     assert sorted(p.name for p in (tmp_path / "sweep").rglob("*")) == before  # read, not recomputed
