@@ -127,9 +127,6 @@ jitted = _Jitted()
 def run_notebook(path, results, monkeypatch):
     """Execute a notebook at reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``) reading the ``wbc-jax``
     outputs under ``results``; fails on any cell's error."""
-    import os
-    from pathlib import Path
-
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     root = Path(__file__).resolve().parent.parent
