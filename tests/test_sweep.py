@@ -22,13 +22,10 @@ import pytest
 
 from wbc_jax.errors import DesignError, ResultsFolderError, UnknownNameError
 
-ROOT = Path(__file__).resolve().parent.parent
-CACHE = os.environ.get("WBC_JAX_TEST_JAX_CACHE", str(ROOT / ".pytest_cache" / "jax_compilation"))
-jax.config.update("jax_compilation_cache_dir", CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from experiments import sweep as S
+from experiments.sweep_loop import METRICS, PARAMETERS
 
-from experiments import sweep as S  # noqa: E402
-from experiments.sweep_loop import METRICS, PARAMETERS  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent  # (the session's compilation cache: tests/conftest.py)
 
 SIZE, CHUNK = 8, 4
 
@@ -178,8 +175,7 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
     out = tmp_path / "killed"
     design = tmp_path / "design.json"
     design.write_text(json.dumps(_design()))
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=CACHE,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
+    env = dict(os.environ, PYTHONPATH=str(ROOT),  # the session's compilation cache comes with os.environ
                XLA_FLAGS=("--xla_force_host_platform_device_count=4 " + os.environ.get("XLA_FLAGS", "")).strip())
     cmd = [sys.executable, "-m", "experiments.sweep", "--design", str(design), "--size", str(SIZE), "--out",
            str(out), "--chunk", str(CHUNK), "--micro-batch", "1", "--fast-compile", "--pause-after-chunk", "30"]

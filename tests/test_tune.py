@@ -2,17 +2,13 @@
 central finite differences of the same loss, on a short horizon."""
 
 import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("WBC_JAX_TEST_JAX_CACHE", str(ROOT / ".pytest_cache" / "jax_compilation")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# (the compilation cache is the session's: tests/conftest.py)
 
 
 # Reverse mode through 5 control periods of the MJX iCub compiles for about 4 minutes on a 2-core
