@@ -130,16 +130,27 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     polys, centres = sole_polygons(robot)
     qpos0 = robot.mj_model.key_qpos[0]
     q_des = qpos0[7:]
-    cfg = LoopConfig(duration=duration, controller=controller)
+    cfg = LoopConfig(duration=duration, controller=controller, settle=SETTLE_S)
     ftt = ft_noise if ft_noise_torque is None else ft_noise_torque
     params = default_params(robot, q_des, dtype=dtype, ft_noise=jnp.asarray([ft_noise] * 3 + [ftt] * 3, dtype),
                             friction=jnp.asarray(1.0 if friction is None else friction, dtype))
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres, polygons=polys)
 
 
+SETTLE_S = 1.0  # the CoM reference rests, then moves; the metrics' window starts here
+
+
 def evaluation_window(t, cfg):
     period = 1.0 / 0.15
     return (t >= cfg.settle) & (t <= cfg.settle + 3 * period)
+
+
+def check_duration(duration, settle=SETTLE_S):
+    """The run must outlast the settling time, whose end starts the evaluation window of the
+    metrics (a shorter run has no window: its CoM and torque metrics would be NaN)."""
+    if not duration > settle + 0.01:
+        raise ValueError(f"--duration must exceed the settling time {settle:g} s, after which the metrics are "
+                         f"taken (at least one control period more), got {duration:g}")
 
 
 def torque_metrics(logs, window, joint_names):
@@ -252,6 +263,7 @@ def run(args):
     from wbc_jax.dynamics import total_mass
     from wbc_jax.progress import LoopProgress
 
+    check_duration(args.duration)
     dtype = jnp.float32 if args.float32 else jnp.float64
     e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
               ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction)
@@ -399,7 +411,12 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="seed of the F/T noise (robot i of a batch: split key i)")
     ap.add_argument("--float32", action="store_true")
     add_arguments(ap)
-    return run(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    try:
+        check_duration(args.duration)
+    except ValueError as e:
+        ap.error(str(e))
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -124,7 +124,8 @@ def run(args):
 
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
               ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque, controller=args.controller,
-              friction=args.friction)
+              friction=args.friction, start_elbow_delta=getattr(args, "start_elbow_delta", 0.0),
+              posture_ramp=tuple(getattr(args, "posture_ramp", None) or (0.5, 2.0)))
     cfg, polys = e["cfg"], e["polygons"]
     out = Path(args.out)
     actuation, extra = None, {}
@@ -223,6 +224,11 @@ def add_arguments(ap):
     ap.add_argument("--arm-force", type=float, default=2.0, help="regulated normal force f_d of each arm (N)")
     ap.add_argument("--mass-error", type=float, default=0.0, help="controller model masses scaled by 1 + this")
     ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N, and N m unless --ft-noise-torque)")
+    ap.add_argument("--start-elbow-delta", type=float, default=0.0,
+                    help="start with both elbows already lowered by this much (rad, negative lowers; shortens the "
+                         f"approach to the table, whose posture target stays at {ELBOW_DELTA} rad)")
+    ap.add_argument("--posture-ramp", type=float, nargs=2, metavar=("START", "LENGTH"), default=(0.5, 2.0),
+                    help="the posture reference ramps to the target from START over LENGTH seconds (default 0.5 2)")
     add_actuation_arguments(ap)
     add_render_arguments(ap)
 

@@ -212,6 +212,9 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
         raise E.DesignError(f"kind {d['kind']!r}: 'grid' or 'random'")
     if not d["duration"] > 0 or not d["settle"] >= 0:
         raise E.DesignError(f"duration must be > 0 and settle >= 0, got {d['duration']} and {d['settle']}")
+    if not d["duration"] > d["settle"]:
+        raise E.DesignError(f"duration {d['duration']} s must exceed settle {d['settle']} s: the metrics are taken "
+                            "after settling (lower 'settle' in the design for shorter runs)")
     if d["size"] <= 0:
         raise E.DesignError(f"the sweep is empty: size {d['size']} (give --size N > 0 or a design 'size')")
     params = design.get("parameters", {})

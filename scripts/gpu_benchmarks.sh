@@ -29,7 +29,7 @@ ident) step ident 150 python3 -m identification.benchmark --robot $R --out $OUT/
 loopc) step loopc 120 python3 -m experiments.loop_components_benchmark --robot $R --batches 1,4096 --float32 --out $OUT/loop_components_h100.json ;;
 qp) step qp 100 python3 -m experiments.qp_benchmark --robot $R --batch 1 16 256 1024 4096 --float32 --out $OUT/qp_benchmark_h100.json ;;
 closed) step closed ${CLOSED_S:-150} python3 -m experiments.closed_loop_benchmark --robot $R --batches ${CLOSED_BATCHES:-1,4096} --out $OUT/closed_loop_h100.json ;;
-probe) step probe 300 python3 -m experiments.sweep --design default --size 1024 --duration 0.5 --chunk 1024 --no-plots --robot $R --out $OUT/sweep_probe ;;
+probe) step probe 300 python3 -m experiments.sweep --design default --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R --out $OUT/sweep_probe ;;
 study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design default --size ${SIZE:-4096} --duration ${DUR:-4} --chunk ${CHUNK:-2048} --baseline-rollouts 2 --cpu-rollouts 8 --robot $R --out $OUT/sweep_study ;;
 tune) step tune ${TUNE_S:-300} python3 -m experiments.tune --robot $R --duration 1.5 --batch 8 --heldout 16 --steps 30 --out $OUT/tune ;;
 esac

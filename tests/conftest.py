@@ -1,7 +1,11 @@
 import os
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+# Four host devices, so that the sweeps shard over a mesh of several devices in-process and in the
+# subprocesses of the tests (which inherit the environment and so compile the same programs);
+# everything else runs on the first device. One thread each: the 2-core machine runs 2 workers.
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false "
+                      "intra_op_parallelism_threads=1")
 # One persistent compilation cache for the test session: the xdist workers and every example they
 # start in a subprocess (which inherit the environment) share their compiled programs.
 os.environ.setdefault("WBC_JAX_TEST_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".pytest_cache"

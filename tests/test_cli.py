@@ -32,13 +32,16 @@ from wbc_jax import cli
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(tempfile.mkdtemp(prefix="wbc_jax_cli_"))  # the examples' results/ (shared with the notebooks)
 TINY = {
-    ("run", "double-support"): ["--duration", "0.05", "--render-frames", "3", "--gif-frames", "2"],
-    ("run", "four-contacts"): ["--duration", "0.05", "--render-frames", "3", "--gif-frames", "2"],
+    # (double support: the metrics' window starts after the 1 s of settling)
+    ("run", "double-support"): ["--duration", "1.05", "--render-frames", "3", "--gif-frames", "2"],
+    # the forearms start just above the table: the skin drives the FSM through S1..S5 within 1.5 s
+    ("run", "four-contacts"): ["--duration", "1.5", "--start-elbow-delta", "-0.04", "--posture-ramp", "0.2", "0.5",
+                               "--render-frames", "3", "--gif-frames", "2"],
     ("run", "counterexample"): ["--n-taus", "9"],
     ("identify", "simulate-dataset"): ["--simulator", "prescribed"],  # no MJX compilation
     ("identify", "simulate-log"): ["--duration", "10"],
     ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation"],
-    ("run", "actuation-study"): ["--duration", "0.05", "--log-duration", "4"],
+    ("run", "actuation-study"): ["--duration", "1.05", "--log-duration", "4"],
     ("run", "estimation-noise"): ["--cases", "6"],
     ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
@@ -268,7 +271,7 @@ def test_study_and_benchmark_examples():
     assert doc["held_out_ft"] and "contact_wrench_estimation" in doc
     assert _run_record(ident)["options"]["samples"] == 300
     doc = json.loads((act / "actuation_study.json").read_text())
-    assert {"a_true", "b_nominal", "c_fitted"} <= set(doc["rows"]) and doc["duration_s"] == pytest.approx(0.05)
+    assert {"a_true", "b_nominal", "c_fitted"} <= set(doc["rows"]) and doc["duration_s"] == pytest.approx(1.05)
     assert not any(r["fell"] for r in doc["rows"].values())
     assert doc["rows"]["a_true"]["coefficient_error"]["max"] == 0.0
     assert doc["rows"]["b_nominal"]["coefficient_error"]["max"] > 0.0
@@ -285,21 +288,43 @@ def test_closed_loop_examples_write_their_folder(name):
     assert code == 0, log[-3000:]
     folder = Path(argv[argv.index("--out") + 1])
     m = json.loads((folder / "metrics.json").read_text())
-    assert m["fell"] is False and m["duration_s"] == pytest.approx(0.05)
+    duration = 1.5 if name == "four-contacts" else 1.05
+    assert m["fell"] is False and m["duration_s"] == pytest.approx(duration)
     assert "compiled in" in log  # the progress lines: compilation shown apart from the run
     import mujoco
 
     model = mujoco.MjModel.from_binary_path(str(folder / "scene.mjb"))
+    n = round(duration * 100)
     with np.load(folder / "logs.npz") as z:
-        assert z["qpos"].shape == (5, model.nq) and z["foot_wrench_world"].shape == (5, 2, 6)
+        logs = {k: z[k] for k in z.files}
+    assert logs["qpos"].shape == (n, model.nq) and logs["foot_wrench_world"].shape == (n, 2, 6)
+    assert np.all(logs["tsid_ok"])
     png = folder / "filmstrip.png"
     assert png.stat().st_size > 1000 and (folder / "rollout.gif").stat().st_size > 0
     assert (folder / f"{name.replace('-', '_')}.png").exists()
     rec = _run_record(folder)
-    assert rec["options"]["duration"] == pytest.approx(0.05) and rec["options"]["precision"] == "float64"
+    assert rec["options"]["duration"] == pytest.approx(duration) and rec["options"]["precision"] == "float64"
     assert {"metrics.json", "logs.npz", "filmstrip.png"} <= set(rec["outputs"])
     if name == "four-contacts":
-        assert m["fsm_states_visited"][0] == 1
+        _check_four_contacts(m, logs, rec)
+
+
+def _check_four_contacts(m, logs, rec):
+    """The short four-contact run of the example, its forearms starting just above the table: the
+    skin drives the FSM through S1, S2, one arm (or both in one step), S5; the arm normal forces
+    approach f_d; the base does not move."""
+    from experiments.four_contacts import fsm_visited
+
+    visited = fsm_visited(logs["fsm"])
+    assert visited in ([1, 2, 3, 5], [1, 2, 4, 5], [1, 2, 5]), visited
+    assert m["fsm_states_visited"] == visited
+    assert rec["options"]["start_elbow_delta"] == pytest.approx(-0.04)
+    assert rec["options"]["posture_ramp"] == pytest.approx([0.2, 0.5])
+    fn = logs["arm_wrench_world"][-20:, :, 2]  # last 0.2 s
+    np.testing.assert_allclose(fn, m["arm_force_desired_N"], rtol=0.1)
+    assert m["arm_force_desired_N"] == 2.0
+    h = logs["base_height"]
+    assert np.max(np.abs(h - h[0])) < 0.01
 
 
 def test_render_replays_qpos(tmp_path):
@@ -353,6 +378,11 @@ def _bad_cases(tmp):
          "--actuation motor"),
         (["run", "four-contacts", "--precision", "float32", "--out", tmp / "a"], cli.EXIT_USAGE, "float64"),
         (["run", "double-support", "--batch", "0", "--out", tmp / "a"], cli.EXIT_USAGE, "--batch"),
+        (["run", "double-support", "--duration", "0.5", "--out", tmp / "a"], cli.EXIT_USAGE, "settling time 1 s"),
+        (["run", "actuation-study", "--duration", "1", "--out", tmp / "a"], cli.EXIT_USAGE, "settling time 1 s"),
+        (["run", "four-contacts", "--posture-ramp", "0.2", "0", "--out", tmp / "a"], cli.EXIT_USAGE, "LENGTH > 0"),
+        (["run", "four-contacts", "--start-elbow-delta", "nan", "--out", tmp / "a"], cli.EXIT_USAGE,
+         "--start-elbow-delta"),
         (["run", "double-support", "--duration", "-1", "--out", tmp / "a"], cli.EXIT_USAGE, "--duration"),
         (["run", "double-support", "--no-such-option"], cli.EXIT_USAGE, "unrecognized"),
         (["bench", "dynamics", "--batch", "0", "--out", tmp / "a"], cli.EXIT_USAGE, "--batch"),

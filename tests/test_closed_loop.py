@@ -64,17 +64,4 @@ def test_bad_controller_input_is_caught_at_build_time(setup):
         check_task_set({"left_foot": "l_sole_contact", "right_foot": "r_sole_contact"}, robot)
 
 
-def test_four_contacts_fsm_and_arm_force_regulation():
-    """Short four-contact run, starting with the forearms just above the table: the skin drives
-    the FSM through S1, S2, one arm, S5; the arm normal forces approach f_d; nothing falls."""
-    from experiments.four_contacts import fsm_visited, setup, simulate
-
-    e = setup(arm_force=2.0, duration=1.5, start_elbow_delta=-0.04, posture_ramp=(0.2, 0.5))
-    logs = jax.tree_util.tree_map(np.asarray, jax.jit(lambda k: simulate(e, k))(jax.random.PRNGKey(0)))
-    visited = fsm_visited(logs["fsm"])
-    assert visited in ([1, 2, 3, 5], [1, 2, 4, 5], [1, 2, 5]), visited  # one arm first, or both in one step
-    assert np.all(np.asarray(logs["tsid_ok"]))
-    fn = logs["arm_wrench_world"][-20:, :, 2]  # last 0.2 s
-    np.testing.assert_allclose(fn, 2.0, rtol=0.1)
-    h = logs["base_height"]
-    assert np.max(np.abs(h - h[0])) < 0.01
+# The four-contact FSM and arm-force regulation: tests/test_cli.py, the `run four-contacts` example.

@@ -1,9 +1,11 @@
 """Sweeps (experiments.sweep): designs, in-loop metrics against the full logs, resume after an
-injected failure and after a killed 4-device subprocess, memory splitting, bad input.
+injected failure and after a killed subprocess, memory splitting, bad input.
 
-One reference sweep (the default study's grid at 8 rollouts, 0.15 s, float64, with a push, F/T
-bias and a lower friction fixed) is shared by the tests; compiled functions are shared through
-the sweep module's cache and, across processes, JAX's persistent compilation cache.
+One reference sweep (the default study's grid at 16 rollouts, 0.15 s, float64, with a push, F/T
+bias and a lower friction fixed), sharded over the 4 host devices the test session forces
+(tests/conftest.py), is shared by the tests; every rollout's metrics equal those of the same
+rollout run alone on one device from its full logs. Compiled functions are shared through the
+sweep module's cache and, across processes, JAX's persistent compilation cache.
 """
 
 import json
@@ -27,7 +29,7 @@ from experiments.sweep_loop import METRICS, PARAMETERS
 
 ROOT = Path(__file__).resolve().parent.parent  # (the session's compilation cache: tests/conftest.py)
 
-SIZE, CHUNK = 8, 4
+SIZE, CHUNK = 16, 8  # two chunks, each 2 rollouts on each of the 4 devices
 
 
 def _design():
@@ -38,9 +40,11 @@ def _design():
 
 @pytest.fixture(scope="module")
 def ref(tmp_path_factory):
-    """The uninterrupted reference sweep (1 device)."""
+    """The uninterrupted reference sweep (4 devices: a chunk of 8 is 2 rollouts per device)."""
+    assert len(jax.local_devices()) == 4, "tests/conftest.py forces 4 host devices"
     out = tmp_path_factory.mktemp("sweep") / "ref"
     summary = S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
+    assert json.loads((out / "manifest.json").read_text())["runs"][0]["n_devices"] == 4
     with np.load(out / "results.npz") as z:
         cols = {k: z[k] for k in z.files}
     return out, summary, cols
@@ -78,6 +82,7 @@ def test_default_design_and_grid_counts():
     ({"parameters": {"mass_error": []}}, 4, DesignError, "empty list"),
     ({"parameters": {"mass_error": [0.0, 0.1, 0.2]}}, 4, DesignError, "multiple of the grid"),
     ({"parameters": {"mass_error": [0.0]}}, 0, DesignError, "empty"),
+    ({"parameters": {"mass_error": [0.0]}, "duration": 0.5, "settle": 1.0}, 1, DesignError, "must exceed settle"),
     ({"parameters": {"ft_noise": [0.0, 1.0]}}, 2, DesignError, "actuation"),
     ({"parameters": {"table_height": [0.0, 0.01]}}, 2, DesignError, "four_contacts"),
     ({"parameters": {"friction": [0.0, 1.0]}}, 2, DesignError, "friction"),
@@ -112,14 +117,19 @@ def logs_fn():
 
 
 def test_metrics_match_the_full_logs(ref, logs_fn):
-    """Every in-loop metric equals the same quantity computed by the experiments' NumPy
-    evaluation (experiments.double_support) from the full per-step logs of rollout()."""
+    """Every in-loop metric of every rollout of the sharded sweep (two chunks, each rollout on one
+    of the 4 devices) equals the same quantity computed by the experiments' NumPy evaluation
+    (experiments.double_support) from the full per-step logs of rollout() run alone."""
+    for r in range(SIZE):
+        _check_metrics_against_full_logs(ref, logs_fn, r)
+
+
+def _check_metrics_against_full_logs(ref, logs_fn, r):
     from experiments.double_support import evaluate, foot_cops
 
     cols = ref[2]
     d, base, run = logs_fn
     cfg = base["cfg"]
-    r = 5
     logs = run({k: jnp.asarray(cols[k][r]) for k in PARAMETERS}, r)
     ev, _ = evaluate(logs, cfg, base["polygons"], base["robot"].joint_names)
     got = {k: cols[k][r] for k in METRICS}
@@ -137,7 +147,7 @@ def test_metrics_match_the_full_logs(ref, logs_fn):
         np.any(np.abs(logs["voltage"]) >= 1.0 - 1e-6, -1)
     np.testing.assert_allclose(got["torque_saturation_s"], sat.sum() * cfg.control_dt, atol=1e-12)
     assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error")]))
-    assert np.isnan(got["fall_time_s"]) and np.isnan(got["arm_force_rel_error"])
+    assert np.isnan(got["fall_time_s"]) == (not got["fell"]) and np.isnan(got["arm_force_rel_error"])
 
 
 def test_push_moves_the_base(ref, logs_fn):
@@ -170,13 +180,14 @@ def test_resume_after_an_injected_failure(ref, tmp_path):
 
 
 def test_killed_sharded_sweep_resumes(ref, tmp_path):
-    """A sweep on 4 forced host devices (subprocess) killed after its first chunk, resumed here
-    on 1 device: the same results as the uninterrupted 1-device sweep, no chunk twice."""
+    """A sweep on 4 host devices in a subprocess (the command line) killed after its first chunk,
+    resumed here: the same results as the uninterrupted sweep, no chunk twice. (The subprocess
+    inherits the session's XLA_FLAGS and compilation cache, so it loads the reference's program.)"""
     out = tmp_path / "killed"
     design = tmp_path / "design.json"
     design.write_text(json.dumps(_design()))
-    env = dict(os.environ, PYTHONPATH=str(ROOT),  # the session's compilation cache comes with os.environ
-               XLA_FLAGS=("--xla_force_host_platform_device_count=4 " + os.environ.get("XLA_FLAGS", "")).strip())
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    assert "--xla_force_host_platform_device_count=4" in env["XLA_FLAGS"]
     cmd = [sys.executable, "-m", "experiments.sweep", "--design", str(design), "--size", str(SIZE), "--out",
            str(out), "--chunk", str(CHUNK), "--micro-batch", "1", "--fast-compile", "--pause-after-chunk", "30"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -200,8 +211,8 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
     S.run_sweep(str(design), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
     man = json.loads((out / "manifest.json").read_text())
     assert [r["chunks_computed"] for r in man["runs"]] == [[0], [1]]
-    assert man["runs"][1]["n_devices"] == 1
-    _same(_results(out), ref[2], exact=False)
+    assert man["runs"][1]["n_devices"] == 4
+    _same(_results(out), ref[2])
 
 
 def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
@@ -210,7 +221,7 @@ def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
     micro-batch 1, the compiled reference's, from XLA's memory analysis): its compilation would
     take minutes on a CPU, and what is tested is the runner's decision."""
     man = json.loads((ref[0] / "manifest.json").read_text())
-    need_1 = man["runs"][0]["memory_bytes_per_device"][f"1x{CHUNK}"]
+    need_1 = man["runs"][0]["memory_bytes_per_device"][f"1x{CHUNK // 4}"]
     assert need_1 > 0
     real = S.Runner.compiled
     asked = []
