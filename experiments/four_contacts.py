@@ -4,10 +4,13 @@
                                         [--ft-noise 0.0] [--ft-noise-torque T] [--actuation ideal|motor]
                                         [--motor-params FILE] [--true-motor-seed N] ...
                                         [--controller analytic|qp] [--friction MU]
+                                        [--start-elbow-delta D] [--posture-ramp START LENGTH]
 
 The CoM reference is held at its initial position; the posture reference ramps (from
-0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.12 rad, which
-lowers the arms onto the table in front of the robot (the hands touch first). The skin
+0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.25 rad, which
+lowers the arms onto the table in front of the robot (the hands touch first);
+``--posture-ramp`` moves the ramp and ``--start-elbow-delta`` starts with the elbows already
+lowered (``--duration 1.8 --start-elbow-delta -0.04 --posture-ramp 0.2 0.5`` reaches S5). The skin
 (MuJoCo touch sensors on the forearms and hands) drives the FSM S2 -> S3/S4 -> S5; in S3-S5 the arm contacts join the force
 distribution with the equality constraints "normal force = f_d, torque = 0" and become rigid
 contacts of the TSID. Writes ``DIR/metrics.json`` and ``DIR/four_contacts.png`` (analogues of
@@ -16,7 +19,8 @@ Figures 9 and 10), ``DIR/logs.npz``, ``DIR/scene.mjb`` and, at batch 1 unless ``
 
 Metrics, besides those of :mod:`experiments.double_support`: ``fsm_states_visited`` (in
 order), ``arm_force_rel_error`` (worst ``|f_n - f_d| / f_d`` over both arms from 1 s after
-each arm's first contact to the end, plant contact forces), ``feet_cop_shift_m`` (largest
+each arm's first contact to the end, plant contact forces; infinite when an arm never
+touched, ``null`` when the run ended within 1 s of a contact), ``feet_cop_shift_m`` (largest
 displacement of either foot's mean CoP between the 0.5 s before the first arm contact and the
 last 0.5 s), ``arm_force_N`` (mean normal force of each arm over its regulated window),
 ``contact_times_s``; ``actuation``, ``torque_tracking_rms_Nm`` and ``torque_estimation_rms_Nm``
@@ -153,7 +157,7 @@ def run(args):
     rel_err, mean_f, t_contact = [], {}, {}
     for k, side in enumerate(("l", "r")):
         on = np.nonzero(active[side])[0]
-        if len(on) == 0:
+        if len(on) == 0:  # never touched: the regulation failed
             rel_err.append(float("inf"))
             continue
         t_contact[side] = float(t[on[0]])
@@ -161,6 +165,9 @@ def run(args):
         if win.any():
             rel_err.append(float(np.max(np.abs(fn_arm[win, k] - args.arm_force)) / args.arm_force))
             mean_f[side] = float(np.mean(fn_arm[win, k]))
+        else:  # the run ended within 1 s of the contact: no regulated window to measure
+            rel_err.append(None)
+    worst = (float("inf") if float("inf") in rel_err else None if None in rel_err else float(max(rel_err)))
     cop, fn_, viol = foot_cops(logs)
     margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
     first = min(t_contact.values()) if t_contact else t[-1]
@@ -169,7 +176,7 @@ def run(args):
     shift = float(np.max(np.linalg.norm(cop[before].mean(0) - cop[after].mean(0), axis=-1))) if before.any() else None
     err = logs["com"] - logs["com_des"]
     metrics = dict(
-        fsm_states_visited=visited, contact_times_s=t_contact, arm_force_rel_error=float(max(rel_err)),
+        fsm_states_visited=visited, contact_times_s=t_contact, arm_force_rel_error=worst,
         arm_force_N=mean_f, arm_force_desired_N=args.arm_force, feet_cop_shift_m=shift,
         com_rms_error_m=np.sqrt(np.mean(err ** 2, axis=0)).tolist(), min_cop_margin_m=float(margins.min()),
         max_friction_cone_violation=float(max(0.0, viol.max())), fell=bool(logs["base_height"].min() <

@@ -34,8 +34,8 @@ SHARED = Path(tempfile.mkdtemp(prefix="wbc_jax_cli_"))  # the examples' results/
 TINY = {
     # (double support: the metrics' window starts after the 1 s of settling)
     ("run", "double-support"): ["--duration", "1.05", "--render-frames", "3", "--gif-frames", "2"],
-    # the forearms start just above the table: the skin drives the FSM through S1..S5 within 1.5 s
-    ("run", "four-contacts"): ["--duration", "1.5", "--start-elbow-delta", "-0.04", "--posture-ramp", "0.2", "0.5",
+    # the forearms start just above the table: S5 at about 0.6 s, then 1.2 s of regulated arm forces
+    ("run", "four-contacts"): ["--duration", "1.8", "--start-elbow-delta", "-0.04", "--posture-ramp", "0.2", "0.5",
                                "--render-frames", "3", "--gif-frames", "2"],
     ("run", "counterexample"): ["--n-taus", "9"],
     ("identify", "simulate-dataset"): ["--simulator", "prescribed"],  # no MJX compilation
@@ -288,7 +288,7 @@ def test_closed_loop_examples_write_their_folder(name):
     assert code == 0, log[-3000:]
     folder = Path(argv[argv.index("--out") + 1])
     m = json.loads((folder / "metrics.json").read_text())
-    duration = 1.5 if name == "four-contacts" else 1.05
+    duration = 1.8 if name == "four-contacts" else 1.05
     assert m["fell"] is False and m["duration_s"] == pytest.approx(duration)
     assert "compiled in" in log  # the progress lines: compilation shown apart from the run
     import mujoco
@@ -322,7 +322,9 @@ def _check_four_contacts(m, logs, rec):
     assert rec["options"]["posture_ramp"] == pytest.approx([0.2, 0.5])
     fn = logs["arm_wrench_world"][-20:, :, 2]  # last 0.2 s
     np.testing.assert_allclose(fn, m["arm_force_desired_N"], rtol=0.1)
-    assert m["arm_force_desired_N"] == 2.0
+    assert m["arm_force_desired_N"] == 2.0 and set(m["contact_times_s"]) == {"l", "r"}
+    assert max(m["contact_times_s"].values()) + 1.0 < 1.8  # a regulated window (from 1 s after contact)
+    assert 0 < m["arm_force_rel_error"] < 0.1 and m["feet_cop_shift_m"] < 0.01
     h = logs["base_height"]
     assert np.max(np.abs(h - h[0])) < 0.01
 
