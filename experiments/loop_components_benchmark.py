@@ -1,7 +1,7 @@
 """Where the closed loop's time goes: the plant step, the controller step, and the SVDs.
 
     python -m experiments.loop_components_benchmark [--batches 1,4096] [--float32]
-        [--out results/loop_components.json]
+        [--cases plant_step,control_step,svd_18x50] [--out results/loop_components.json]
 
 Times, each as a ``lax.scan`` compiled apart and run on a fixed standing state of the iCub,
 at every batch size (``vmap``):
@@ -50,6 +50,28 @@ def _repeat(f):
     return run
 
 
+SVD_SIZES = ((18, 50), (32, 62), (6, 12))
+
+
+def case_names():
+    """The names of the timed cases, in order."""
+    algorithms = [a.name.lower() for a in jax.lax.linalg.SvdAlgorithm if a.name != "DEFAULT"]
+    return ["plant_step", "control_step"] + [f"svd_{r}x{c}_{a}" for r, c in SVD_SIZES
+                                             for a in ["default"] + algorithms]
+
+
+def selected_cases(prefixes):
+    """The case names that start with one of ``prefixes`` (all for ``None``); ``ValueError``
+    naming a prefix that selects none."""
+    names = case_names()
+    if not prefixes:
+        return names
+    unknown = [c for c in prefixes if not any(n.startswith(c) for n in names)]
+    if unknown:
+        raise ValueError(f"--cases: {', '.join(unknown)} select no case; the cases are {', '.join(names)}")
+    return [n for n in names if any(n.startswith(c) for c in prefixes)]
+
+
 def run(args):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
@@ -69,7 +91,13 @@ def run(args):
     params = default_params(robot, qpos0[7:], dtype=dtype)
     cfg = LoopConfig()
     m = plant.mjx_model
-    d0 = jax.jit(mjx.forward)(m, mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype)))  # not eager
+    # the standing state from MuJoCo C (its forward pass; no MJX forward to compile), in the
+    # dtypes and shapes of MJX's own data
+    mjd = mujoco.MjData(plant.mj_model)
+    mjd.qpos[:] = qpos0
+    mujoco.mj_forward(plant.mj_model, mjd)
+    d0 = jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, b.dtype), mjx.put_data(plant.mj_model, mjd),
+                                mjx.make_data(m))
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
     com0 = jnp.asarray(np.asarray(d0.subtree_com[1]), dtype)
     tau0 = jnp.zeros(robot.n_joints, dtype)
@@ -88,7 +116,8 @@ def run(args):
     rng = np.random.default_rng(0)
     # TSID levels of double support (x = (nudot, f): 38 + 12 columns): constraints 18 rows,
     # posture 32 rows; four contacts: 62 columns; the distribution: 6 x 12
-    mats = {f"{r}x{c}": jnp.asarray(rng.standard_normal((r, c)), dtype) for r, c in ((18, 50), (32, 62), (6, 12))}
+    mats = {f"{r}x{c}": jnp.asarray(rng.standard_normal((r, c)), dtype) for r, c in SVD_SIZES}
+    wanted = selected_cases(args.cases)
     algorithms = [a for a in jax.lax.linalg.SvdAlgorithm if a.name != "DEFAULT"]
     rows = []
     for batch in args.batches:
@@ -101,6 +130,7 @@ def run(args):
                     s = jax.lax.linalg.svd(x, full_matrices=False, compute_uv=True, algorithm=alg)[1]
                     return x + 1e-9 * s.sum()
                 cases[f"svd_{name}_{alg.name.lower() if alg else 'default'}"] = (f, tile(a))
+        cases = {n: v for n, v in cases.items() if n in wanted}
         for name, (f, x) in cases.items():
             try:
                 t_compile, t = _time(jax.vmap(_repeat(f)), x)
@@ -126,8 +156,15 @@ def main(argv=None):
     ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name or generated MJCF path")
     ap.add_argument("--batches", type=lambda s: [int(x) for x in s.split(",")], default=[1, 4096])
     ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--cases", type=lambda s: [c for c in s.split(",") if c], default=None,
+                    help="time only these comma-separated cases (a name, or a prefix such as svd_18x50)")
     ap.add_argument("--out", default="results/loop_components.json")
-    return run(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    try:
+        selected_cases(args.cases)
+    except ValueError as e:
+        ap.error(str(e))
+    return run(args)
 
 
 if __name__ == "__main__":

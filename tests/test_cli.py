@@ -46,7 +46,7 @@ TINY = {
     ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
                                   "--contact-cases", "4", "--simulator", "prescribed"],  # no MJX compilation
-    ("bench", "loop-components"): ["--batch", "1"],
+    ("bench", "loop-components"): ["--batch", "1", "--cases", "plant_step,control_step,svd_6x12_default"],
 }
 SUBCOMMANDS = [("models", "list"), ("models", "build"), ("models", "inspect"), ("run", "double-support"),
                ("run", "four-contacts"), ("run", "counterexample"), ("run", "actuation-study"),
@@ -259,7 +259,7 @@ def test_study_and_benchmark_examples():
     assert _run_record(noise)["options"]["cases"] == 6
     rows = json.loads((loopc / "loop_components.json").read_text())["rows"]
     cases = {r["case"] for r in rows}
-    assert {"plant_step", "control_step"} <= cases and all(r["batch"] == 1 for r in rows)
+    assert cases == {"plant_step", "control_step", "svd_6x12_default"} and all(r["batch"] == 1 for r in rows)
     assert all(r["ms_per_call"] > 0 for r in rows if r["case"] in ("plant_step", "control_step"))
     rows = json.loads((closed / "closed_loop_benchmark.json").read_text())["rows"]
     assert [r["batch"] for r in rows] == [1] and rows[0]["duration_s"] == pytest.approx(0.02)
@@ -388,6 +388,8 @@ def _bad_cases(tmp):
         (["run", "double-support", "--duration", "-1", "--out", tmp / "a"], cli.EXIT_USAGE, "--duration"),
         (["run", "double-support", "--no-such-option"], cli.EXIT_USAGE, "unrecognized"),
         (["bench", "dynamics", "--batch", "0", "--out", tmp / "a"], cli.EXIT_USAGE, "--batch"),
+        (["bench", "loop-components", "--cases", "plant_step,svd_7x7", "--out", tmp / "a"], cli.EXIT_USAGE,
+         "svd_7x7 select no case"),
         (["render", tmp], cli.EXIT_INPUT, "scene.mjb is missing"),
         (["identify"], cli.EXIT_USAGE, "give one of"),
         (["run", "double-support", "--device", "gpu", "--out", tmp / "a"], cli.EXIT_ENV, "--device gpu"),

@@ -46,9 +46,9 @@ def simulate_rows(duration=DURATION):
     key = jax.random.PRNGKey(0)
     run = jax.jit(jax.vmap(lambda a: rollout(robot, e["plant"], e["params"], cfg, e["qpos0"], key, actuation=a,
                                              sole_centres=e["centres"])))
-    logs = run.lower(acts).compile(FAST_COMPILE_OPTIONS)(acts)  # short horizon: compilation dominates
-    logs = jax.tree_util.tree_map(np.asarray, logs)
-    return dict(e, cfg=cfg, tr=tr, true=true, act=act, logs=logs)
+    compiled = run.lower(acts).compile(FAST_COMPILE_OPTIONS)  # short horizon: compilation dominates
+    logs = jax.tree_util.tree_map(np.asarray, compiled(acts))
+    return dict(e, cfg=cfg, tr=tr, true=true, act=act, logs=logs, compiled=compiled, acts=acts)
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +75,15 @@ def test_motor_loop_is_finite_and_stands(loop):
     fz = logs["foot_wrench_world"][:, -1, :, 2].sum(-1)
     weight = 9.81 * float(wbc_jax.dynamics.total_mass(robot))
     assert np.all(np.abs(fz - weight) < 0.1 * weight)
+
+
+def test_each_lane_is_its_own_rollout(loop):
+    """The same four rows in another order (each in another lane of the vmapped rollout, the NaN
+    row among them) give the same logs, permuted: nothing leaks between robots of a batch."""
+    perm = np.array([2, 3, 0, 1])
+    again = loop["compiled"](jax.tree_util.tree_map(lambda x: x[perm], loop["acts"]))  # same shapes: no recompile
+    for k in ("tau", "tau_applied", "voltage", "base_height", "foot_wrench_world", "qpos"):
+        np.testing.assert_allclose(np.asarray(again[k]), loop["logs"][k][perm], rtol=1e-6, atol=1e-9, err_msg=k)
 
 
 def test_true_coefficients_track_better_than_30_percent_off(loop):

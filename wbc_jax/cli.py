@@ -706,14 +706,19 @@ def _bench_identification(args, argv):
 
 def _bench_loop_components(args, argv):
     _check_robot(args.robot)
+    from experiments import loop_components_benchmark
+
+    cases = [c for c in (args.cases or "").split(",") if c]
+    try:
+        loop_components_benchmark.selected_cases(cases)
+    except ValueError as e:
+        raise CliError(str(e), EXIT_USAGE) from None
     _apply_device_and_precision(args)
     out = _out_dir(args.out)
 
     def job():
-        from experiments import loop_components_benchmark
-
         fwd = ["--robot", args.robot, "--batches", ",".join(map(str, args.batch)),
-               "--out", str(out / "loop_components.json")]
+               "--out", str(out / "loop_components.json")] + (["--cases", ",".join(cases)] if cases else [])
         if args.precision == "float32":
             fwd.append("--float32")
         return _call_main(loop_components_benchmark.main, fwd), {"results": "loop_components.json"}
@@ -973,6 +978,8 @@ def build_parser() -> argparse.ArgumentParser:
                       epilog=_epilog("wbc-jax bench loop-components --batch 1 --out results/bench_loop_components"))
     _add_robot(p)
     p.add_argument("--batch", type=int, nargs="+", default=[1, 4096], help="batch sizes")
+    p.add_argument("--cases", default=None, help="comma-separated cases (names or prefixes: plant_step, "
+                   "control_step, svd_18x50, ...); default all")
     _add_common(p, "results/bench_loop_components", batch=False, seed=False)
     p.set_defaults(func=_bench_loop_components)
 
