@@ -40,7 +40,8 @@ TINY = {
     ("run", "counterexample"): ["--n-taus", "9"],
     ("identify", "simulate-dataset"): ["--simulator", "prescribed"],  # no MJX compilation
     ("identify", "simulate-log"): ["--duration", "10"],
-    ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation"],
+    ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation",
+                            "--no-single"],
     ("run", "actuation-study"): ["--duration", "1.05", "--log-duration", "4"],
     ("run", "estimation-noise"): ["--cases", "6"],
     ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
@@ -241,6 +242,7 @@ def test_bench_dynamics_example():
     folder = Path(argv[argv.index("--out") + 1])
     doc = json.loads((folder / "dynamics_benchmark.json").read_text())
     assert [r["batch"] for r in doc["results"]] == [1] and doc["results"][0]["bundle_samples_per_s"] > 0
+    assert doc["single_call_us"] is None and doc["single_call_closed_over_us"] is None  # --no-single
     assert _run_record(folder)["options"]["batch"] == [1]
 
 

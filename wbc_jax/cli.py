@@ -660,7 +660,7 @@ def _bench_dynamics(args, argv):
                "--out", str(out / "dynamics_benchmark.json")]
         if args.repeats:
             fwd += ["--repeats", str(args.repeats)]
-        for flag in ("no_peer", "no_split", "no_estimation"):
+        for flag in ("no_peer", "no_split", "no_estimation", "no_single"):
             if getattr(args, flag):
                 fwd.append("--" + flag.replace("_", "-"))
         return _call_main(dynamics_benchmark.main, fwd), {"results": "dynamics_benchmark.json"}
@@ -945,6 +945,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-peer", action="store_true", help="skip mjx.forward")
     p.add_argument("--no-split", action="store_true", help="skip the per-stage split")
     p.add_argument("--no-estimation", action="store_true", help="skip the estimation benchmark")
+    p.add_argument("--no-single", action="store_true", help="skip the unbatched single-call timings")
     _add_common(p, "results/bench_dynamics", batch=False, seed=False, default_precision="float32")
     p.set_defaults(func=_bench_dynamics)
     p = bs.add_parser("closed-loop", help="closed-loop throughput (simulated s per wall s)",
