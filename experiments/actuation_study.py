@@ -184,14 +184,9 @@ def main(argv=None):
     ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T force noise std in the closed loop (N)")
     ap.add_argument("--ft-noise-torque", type=float, default=None, help="F/T torque noise std (N m)")
     ap.add_argument("--diagnostics", action="store_true", help="add the diagnostic rows (see the module doc)")
-    args = ap.parse_args(argv)
-    from experiments.double_support import check_duration
+    from experiments.double_support import parse_args_checked
 
-    try:
-        check_duration(args.duration)
-    except ValueError as e:
-        ap.error(str(e))
-    return run(args)
+    return run(parse_args_checked(ap, argv))
 
 
 if __name__ == "__main__":

@@ -145,6 +145,16 @@ def evaluation_window(t, cfg):
     return (t >= cfg.settle) & (t <= cfg.settle + 3 * period)
 
 
+def parse_args_checked(ap, argv):
+    """``ap.parse_args(argv)``, with :func:`check_duration` on ``--duration`` as a usage error."""
+    args = ap.parse_args(argv)
+    try:
+        check_duration(args.duration)
+    except ValueError as e:
+        ap.error(str(e))
+    return args
+
+
 def check_duration(duration, settle=SETTLE_S):
     """The run must outlast the settling time, whose end starts the evaluation window of the
     metrics (a shorter run has no window: its CoM and torque metrics would be NaN)."""
@@ -411,12 +421,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="seed of the F/T noise (robot i of a batch: split key i)")
     ap.add_argument("--float32", action="store_true")
     add_arguments(ap)
-    args = ap.parse_args(argv)
-    try:
-        check_duration(args.duration)
-    except ValueError as e:
-        ap.error(str(e))
-    return run(args)
+    return run(parse_args_checked(ap, argv))
 
 
 if __name__ == "__main__":
