@@ -109,6 +109,9 @@ def set_friction(mj_model, mu):
     mj_model.geom_friction[:, 0] = float(mu)
 
 
+SETTLE_S = 1.0  # the CoM reference rests, then moves; the metrics' window starts here
+
+
 def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_error=0.0, ft_noise=0.0,
           ft_noise_torque=None, dtype=jnp.float64, controller="analytic", friction=None):
     """Everything a double-support rollout needs: ``dict(robot, plant, params, cfg, qpos0,
@@ -137,19 +140,23 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres, polygons=polys)
 
 
-SETTLE_S = 1.0  # the CoM reference rests, then moves; the metrics' window starts here
-
 
 def evaluation_window(t, cfg):
     period = 1.0 / 0.15
     return (t >= cfg.settle) & (t <= cfg.settle + 3 * period)
 
 
-def parse_args_checked(ap, argv):
-    """``ap.parse_args(argv)``, with :func:`check_duration` on ``--duration`` as a usage error."""
+def check_arguments(args):
+    """``ValueError`` naming the option when the command-line options cannot give a run with
+    metrics (the command line reports it as a usage error)."""
+    check_duration(args.duration)
+
+
+def parse_args_checked(ap, argv, check=check_arguments):
+    """``ap.parse_args(argv)``, with ``check(args)`` (``ValueError``) as a usage error."""
     args = ap.parse_args(argv)
     try:
-        check_duration(args.duration)
+        check(args)
     except ValueError as e:
         ap.error(str(e))
     return args
@@ -273,7 +280,7 @@ def run(args):
     from wbc_jax.dynamics import total_mass
     from wbc_jax.progress import LoopProgress
 
-    check_duration(args.duration)
+    check_arguments(args)
     dtype = jnp.float32 if args.float32 else jnp.float64
     e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
               ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction)

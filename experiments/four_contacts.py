@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -42,10 +43,11 @@ import mujoco
 import numpy as np
 
 from experiments.double_support import (add_actuation_arguments, add_render_arguments, contact_quality, foot_cops,
-                                        plot_feet_cop, polygon_margin, save_and_render, set_friction, sole_polygons,
-                                        torque_metrics)
+                                        parse_args_checked, plot_feet_cop, polygon_margin, save_and_render,
+                                        set_friction, sole_polygons, torque_metrics)
 
 ELBOW_DELTA = -0.25
+POSTURE_RAMP = (0.5, 2.0)  # start and length (s) of the posture reference's ramp
 
 
 def arm_points(robot, qpos):
@@ -69,7 +71,7 @@ def arm_points(robot, qpos):
 
 
 def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_error=0.0, ft_noise=0.0,
-          start_elbow_delta=0.0, posture_ramp=(0.5, 2.0), dtype=jnp.float64, ft_noise_torque=None,
+          start_elbow_delta=0.0, posture_ramp=POSTURE_RAMP, dtype=jnp.float64, ft_noise_torque=None,
           controller="analytic", friction=None):
     """Everything a four-contact rollout needs: ``dict(robot, plant, params, cfg, qpos0,
     centres, arm_points, polygons)``; ``robot`` is the controller's model (masses scaled by
@@ -128,8 +130,7 @@ def run(args):
 
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
               ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque, controller=args.controller,
-              friction=args.friction, start_elbow_delta=getattr(args, "start_elbow_delta", 0.0),
-              posture_ramp=tuple(getattr(args, "posture_ramp", None) or (0.5, 2.0)))
+              friction=args.friction, start_elbow_delta=args.start_elbow_delta, posture_ramp=tuple(args.posture_ramp))
     cfg, polys = e["cfg"], e["polygons"]
     out = Path(args.out)
     actuation, extra = None, {}
@@ -234,10 +235,21 @@ def add_arguments(ap):
     ap.add_argument("--start-elbow-delta", type=float, default=0.0,
                     help="start with both elbows already lowered by this much (rad, negative lowers; shortens the "
                          f"approach to the table, whose posture target stays at {ELBOW_DELTA} rad)")
-    ap.add_argument("--posture-ramp", type=float, nargs=2, metavar=("START", "LENGTH"), default=(0.5, 2.0),
-                    help="the posture reference ramps to the target from START over LENGTH seconds (default 0.5 2)")
+    ap.add_argument("--posture-ramp", type=float, nargs=2, metavar=("START", "LENGTH"), default=POSTURE_RAMP,
+                    help="the posture reference ramps to the target from START over LENGTH seconds "
+                         f"(default {POSTURE_RAMP[0]:g} {POSTURE_RAMP[1]:g})")
     add_actuation_arguments(ap)
     add_render_arguments(ap)
+
+
+def check_arguments(args):
+    """``ValueError`` naming the option for a posture ramp or a starting elbow angle the run
+    cannot use (the command line reports it as a usage error)."""
+    start, length = args.posture_ramp
+    if not (math.isfinite(start) and math.isfinite(length) and start >= 0 and length > 0):
+        raise ValueError(f"--posture-ramp START LENGTH needs START >= 0 and LENGTH > 0, got {[start, length]}")
+    if not (math.isfinite(args.start_elbow_delta) and abs(args.start_elbow_delta) < 1.0):
+        raise ValueError(f"--start-elbow-delta must be a finite angle below 1 rad in size, got {args.start_elbow_delta}")
 
 
 def main(argv=None):
@@ -247,7 +259,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1, help="robots (differing by their F/T noise); metrics of robot 0")
     ap.add_argument("--seed", type=int, default=0, help="seed of the F/T noise")
     add_arguments(ap)
-    return run(ap.parse_args(argv))
+    return run(parse_args_checked(ap, argv, check_arguments))
 
 
 if __name__ == "__main__":

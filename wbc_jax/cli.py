@@ -28,7 +28,6 @@ on stderr (``WBC_JAX_DEBUG=1`` adds the traceback of unexpected errors).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import textwrap
@@ -323,15 +322,8 @@ def _closed_loop_job(module, args, argv):
     _check_robot(args.robot)
     _positive(args, "batch", "duration", "render_frames")
     _positive(args, "gif_frames", "ft_noise", allow_zero=("gif_frames", "ft_noise"))
-    ramp = getattr(args, "posture_ramp", None)
-    if ramp is not None and not (all(math.isfinite(v) for v in ramp) and ramp[0] >= 0 and ramp[1] > 0):
-        raise CliError(f"--posture-ramp START LENGTH needs START >= 0 and LENGTH > 0, got {list(ramp)}", EXIT_USAGE)
-    delta = getattr(args, "start_elbow_delta", None)
-    if delta is not None and not (math.isfinite(delta) and abs(delta) < 1.0):
-        raise CliError(f"--start-elbow-delta must be a finite angle below 1 rad in size, got {delta}", EXIT_USAGE)
     _check_actuation_options(args)
-    if hasattr(module, "check_duration"):  # double support: the metrics' window starts after settling
-        _check_duration(module.check_duration, args.duration)
+    _check_with(module.check_arguments, args)  # the experiment's own options
     _apply_device_and_precision(args)
     out = _out_dir(args.out)
     args.float32 = args.precision == "float32"
@@ -386,9 +378,10 @@ def _run_counterexample(args, argv):
     return _run_recorded(out, argv, args, job)
 
 
-def _check_duration(check, duration):
+def _check_with(check, *args):
+    """``check(*args)``'s ``ValueError`` as a usage error."""
     try:
-        check(duration)
+        check(*args)
     except ValueError as e:
         raise CliError(str(e), EXIT_USAGE) from None
 
@@ -398,7 +391,7 @@ def _run_actuation_study(args, argv):
     _positive(args, "duration", "log_duration")
     from experiments.double_support import check_duration
 
-    _check_duration(check_duration, args.duration)
+    _check_with(check_duration, args.duration)
     _apply_device_and_precision(args)
     out = _out_dir(args.out)
 
@@ -709,10 +702,7 @@ def _bench_loop_components(args, argv):
     from experiments import loop_components_benchmark
 
     cases = [c for c in (args.cases or "").split(",") if c]
-    try:
-        loop_components_benchmark.selected_cases(cases)
-    except ValueError as e:
-        raise CliError(str(e), EXIT_USAGE) from None
+    _check_with(loop_components_benchmark.selected_cases, cases)
     _apply_device_and_precision(args)
     out = _out_dir(args.out)
 
