@@ -629,24 +629,30 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         actuation = IdealActuation(actuation)
     sampled = bool(getattr(actuation, "uses_sample_state", False))
     m = plant.mjx_model
+    # The initial data are not passed through mjx.forward here: the scan's first iteration
+    # evaluates them with the plant step itself (see ``step``), so that the program holds one
+    # copy of MJX's forward pass instead of two (a quarter of a closed loop's compilation).
     d0 = mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype))
-    d0 = mjx.forward(m, d0)
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
     com0 = controller_quantities(robot, state0, ())["com"]
     sole_centres = jnp.asarray(sole_centres if sole_centres is not None else np.zeros((2, 3)), com0.dtype)
     arm_points = jnp.asarray(arm_points if arm_points is not None else np.zeros((2, 3)), com0.dtype)
     groups = [(g,) for g in plant.foot_geoms] + (list(plant.arm_geoms) if cfg.arms else [])
     nj = robot.n_joints
+    frozen = ("qpos", "qvel", "act", "time", "qacc_warmstart")  # what mjx.step's integration writes
 
     def joint_torque(d):
         return (d.qfrc_actuator + d.qfrc_passive)[m.nv - nj:]
 
-    def plant_step(d, command):
+    def plant_step(d, command, first):
+        """One MJX step; with ``first`` (the scan's first iteration) the integration is undone
+        and the inputs are zero, so the step is ``mjx.forward`` of the initial state."""
         pre = (d.qpos, d.qvel)
-        d = d.replace(ctrl=actuation.plant(m, command, d.qvel))
+        d_in = d.replace(ctrl=jnp.where(first, 0.0, actuation.plant(m, command, d.qvel)))
         if disturbance is not None:
-            d = d.replace(xfrc_applied=disturbance(m, d))
-        d = mjx.step(m, d)
+            d_in = d_in.replace(xfrc_applied=jnp.where(first, 0.0, disturbance(m, d_in)))
+        d = mjx.step(m, d_in)
+        d = d.replace(**{f: jnp.where(first, getattr(d_in, f), getattr(d, f)) for f in frozen})
         return d, ((joint_torque(d), pre) if sampled else joint_torque(d))
 
     def observe(d, pre, obs):
@@ -658,8 +664,24 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         nudot = jnp.concatenate([d.qacc[:3], R @ d.qacc[3:6], d.qacc[6:]])
         return dict(obs, sample_state=st, sample_nudot=nudot)
 
-    def step(carry, k):
-        d, fsm_state, q_hold, key, act_carry, pre, acc = carry
+    def plant_period(d, command, pre, first):
+        """The plant steps of one control period and the plant's half of the period's log."""
+        d, out = jax.lax.scan(lambda dd, _: plant_step(dd, command, first), d, None, length=cfg.substeps)
+        if sampled:
+            applied, pres = out
+            pre = jax.tree_util.tree_map(lambda x: x[-1], pres)
+        else:
+            applied = out
+        wc = contact_wrenches(plant, d, groups)
+        log = dict(qpos=d.qpos, foot_wrench_world=wc[:2], arm_wrench_world=wc[2:], base_height=d.qpos[2],
+                   sole_pos=d.site_xpos[plant.sole_sites], sole_rot=d.site_xmat[plant.sole_sites],
+                   tau_applied=jnp.mean(applied, 0))
+        return d, pre, log
+
+    def controller_period(d, ctl, pre, k):
+        """Sensing, control and actuation command of control period ``k``, from the plant data
+        ``d`` at its start; the controller's half of the period's log."""
+        fsm_state, q_hold, key, act_carry = ctl
         key, sub = jax.random.split(key)
         t = k * cfg.control_dt
         tau_at_sample = joint_torque(d)
@@ -674,29 +696,37 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         if sampled:
             obs = observe(d, pre, obs)
         command, act_carry, act_log = actuation.command(robot, act_carry, tau, obs, k, cfg)
-        d, out = jax.lax.scan(lambda dd, _: plant_step(dd, command), d, None, length=cfg.substeps)
-        if sampled:
-            applied, pres = out
-            pre = jax.tree_util.tree_map(lambda x: x[-1], pres)
-        else:
-            applied = out
-        wc = contact_wrenches(plant, d, groups)
-        scan_tick(k)  # progress bars (a no-op unless one is active when the loop is traced)
-        log.update(t=t, tau=tau, q=state.joint_positions, qpos=d.qpos, foot_wrench_world=wc[:2], arm_wrench_world=wc[2:], base_height=d.qpos[2], skin=skin,
-                   sole_pos=d.site_xpos[plant.sole_sites], sole_rot=d.site_xmat[plant.sole_sites],
-                   tau_applied=jnp.mean(applied, 0), tau_applied_at_sample=tau_at_sample, **act_log)
+        log.update(t=t, tau=tau, q=state.joint_positions, skin=skin, tau_applied_at_sample=tau_at_sample, **act_log)
+        return (fsm_state, q_hold, key, act_carry), command, log
+
+    # Iteration i of the scan runs the plant steps of period i - 1 with the command carried from
+    # iteration i - 1, then the controller of period i on the data they leave. Iteration 0's plant
+    # steps only evaluate the initial state (``plant_step``), and its log row is dropped; the
+    # controller of the extra last iteration is not applied.
+    def step(carry, i):
+        d, command, ctl, pre, acc, pending = carry
+        first = i == 0
+        d, pre, plant_log = plant_period(d, command, pre, first)
+        log = dict(pending, **plant_log)  # period i - 1
+        scan_tick(i - 1)  # progress bars (a no-op unless one is active when the loop is traced)
+        ctl, command, pending = controller_period(d, ctl, pre, i)
         if reducer is not None:
-            return (d, fsm_state, q_hold, key, act_carry, pre, reducer.update(acc, log)), None
-        return (d, fsm_state, q_hold, key, act_carry, pre, acc), log
+            acc = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), acc, reducer.update(acc, log))
+            return (d, command, ctl, pre, acc, pending), None
+        return (d, command, ctl, pre, acc, pending), log
 
     pre0 = (d0.qpos, d0.qvel) if sampled else ()
     acc0 = reducer.init() if reducer is not None else ()
-    init = (d0, jnp.asarray(FSM.S1), initial_hold(robot, cfg, state0.joint_positions), key, actuation.init(robot, state0),
-            pre0, acc0)
-    carry, logs = jax.lax.scan(step, init, jnp.arange(cfg.n_control))
+    ctl0 = (jnp.asarray(FSM.S1, jnp.int32), initial_hold(robot, cfg, state0.joint_positions), key,
+            actuation.init(robot, state0))
+    # the command and the controller's log of a period, as zeros of their shapes
+    _, command0, pending0 = jax.tree_util.tree_map(
+        lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(controller_period, d0, ctl0, pre0, 0))
+    init = (d0, command0, ctl0, pre0, acc0, pending0)
+    carry, logs = jax.lax.scan(step, init, jnp.arange(cfg.n_control + 1))
     if reducer is not None:
-        return reducer.finalize(carry[-1])
-    return logs
+        return reducer.finalize(carry[4])
+    return jax.tree_util.tree_map(lambda x: x[1:], logs)
 
 
 # XLA:CPU options for short horizons, where compilation dominates: backend optimizations off

@@ -18,12 +18,14 @@ import sys
 import threading
 import time
 
+import numpy as np
+
 _ACTIVE = None
 
 
 def scan_tick(k) -> None:
     """Inside a scan body: advance the active progress bar by one step (``k`` is the step
-    index, only used so that the callback depends on the loop)."""
+    index; a negative one, the closed loop's initial evaluation, is not counted)."""
     bar = _ACTIVE
     if bar is None or not bar.ticks_enabled:
         return
@@ -102,8 +104,10 @@ class LoopProgress:
                 if self._t_first is None and self._bar is not None:
                     self._bar.refresh()
 
-    def tick(self, *_):
+    def tick(self, k=0, *_):
         if _ACTIVE is not self:  # a program traced under an earlier bar, run again later
+            return
+        if np.ndim(k) == 0 and int(k) < 0:  # before the first step: nothing to count
             return
         with self._lock:
             now = time.perf_counter()
