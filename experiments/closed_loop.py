@@ -394,21 +394,25 @@ def make_plant(mj_model) -> Plant:
 
 def contact_wrenches(plant: Plant, d, groups):
     """True contact wrenches (len(groups), 6) on groups of robot geoms, ``[force; torque about the
-    world origin]``, from the plant's contact forces (ground truth for the metrics only)."""
+    world origin]``, from the plant's contact forces (ground truth for the metrics only).
+
+    All contacts at once: MJX's contact layout (constraint addresses, dimensions) is static, so
+    the forces of each contact dimension are one gather, and each group's total one product."""
     m = plant.mjx_model
     con = d._impl.contact
-    n = con.geom1.shape[0]
-    forces = [mjx._src.support.contact_force(m, d, i, to_world_frame=True)[:3] for i in range(n)]
-    out = []
-    for group in groups:
-        total = jnp.zeros(6, d.qpos.dtype)
-        for i in range(n):
-            on2 = jnp.any(jnp.stack([con.geom2[i] == g for g in group]))
-            on1 = jnp.any(jnp.stack([con.geom1[i] == g for g in group]))
-            fw = jnp.where(on2, 1.0, jnp.where(on1, -1.0, 0.0)) * forces[i]  # MuJoCo: force on geom2
-            total = total + jnp.concatenate([fw, jnp.cross(con.pos[i], fw)])
-        out.append(total)
-    return jnp.stack(out)
+    dtype = d.qpos.dtype
+    active = np.asarray(con.efc_address) >= 0
+    parts = [mjx._src.support.contact_force_dim(m, d, int(dim)) for dim in np.unique(np.asarray(con.dim)[active])]
+    if not parts:
+        return jnp.zeros((len(groups), 6), dtype)
+    f = jnp.concatenate([p[0][:, :3] for p in parts])  # contact frame: normal, tangents
+    idx = np.concatenate([p[1] for p in parts])
+    fw = jnp.einsum("nk,nkj->nj", f, con.frame[idx])  # world axes (MuJoCo: the force on geom2)
+    w = jnp.concatenate([fw, jnp.cross(con.pos[idx], fw)], -1)
+    g1, g2 = con.geom1[idx], con.geom2[idx]
+    sign = jnp.stack([jnp.where(jnp.isin(g2, jnp.asarray(g)), 1.0, jnp.where(jnp.isin(g1, jnp.asarray(g)), -1.0, 0.0))
+                      for g in groups]).astype(dtype)
+    return sign @ w
 
 
 SKIN_THRESHOLD_N = 0.1
