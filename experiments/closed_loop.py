@@ -22,7 +22,9 @@
     the *true* motor model (eq. 3) at every simulation step.
 
 The whole rollout is one ``lax.scan`` over control steps with an inner scan over plant steps,
-``vmap``-able over robots and parameters.
+``vmap``-able over robots and parameters. Its first iteration evaluates the initial state with
+the plant step itself (integration undone), so that a compiled rollout holds MJX's forward
+pass once.
 """
 
 from __future__ import annotations
