@@ -1,4 +1,5 @@
-"""Bad controller input is caught when the loop is built.
+"""Bad controller input is caught when the loop is built; the rollout's program holds one copy of
+MJX's forward pass and of the controller (what keeps its compilation short).
 
 Where the closed loop itself is tested: batches of rollouts against single rollouts, over
 controller gains, model errors and noise (tests/test_sweep.py: every rollout of a sharded,
@@ -7,6 +8,7 @@ other, the motors, the estimator and the fallbacks in the loop (tests/test_close
 the two experiments of the paper, the four-contact FSM and the arm-force regulation
 (tests/test_cli.py, the `run double-support` and `run four-contacts` examples)."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -25,3 +27,34 @@ def test_bad_controller_input_is_caught_at_build_time(robot):
         MomentumGains.create(kp_com=np.ones(4), kd_momentum=np.ones(6))
     with pytest.raises(ControlError, match="S3"):
         check_task_set({"left_foot": "l_sole_contact", "right_foot": "r_sole_contact"}, robot)
+
+
+def test_rollout_traces_forward_and_controller_once(monkeypatch):
+    """Tracing a rollout calls MJX's forward pass once (inside the plant step: the initial state
+    is evaluated by the scan's first iteration) and the controller twice (the scan body, traced
+    once: no weakly typed carry makes lax.scan retrace it, and jax.eval_shape of a period for the
+    carried log); the first logged period is the one starting at t = 0."""
+    from mujoco.mjx._src import forward as mjx_forward
+
+    from experiments import closed_loop as CL
+    from experiments.double_support import setup
+
+    calls = {"forward": 0, "control": 0}
+
+    def counted(name, fn):
+        def wrapper(*a, **k):
+            calls[name] += 1
+            return fn(*a, **k)
+        return wrapper
+
+    from mujoco import mjx
+
+    monkeypatch.setattr(mjx_forward, "forward", counted("forward", mjx_forward.forward))  # as mjx.step calls it
+    monkeypatch.setattr(mjx, "forward", counted("forward", mjx.forward))  # as the public function
+    monkeypatch.setattr(CL, "control", counted("control", CL.control))
+    e = setup(duration=0.03)
+    cfg = CL.LoopConfig(duration=0.03, settle=0.0)
+    out = jax.eval_shape(lambda key: CL.rollout(e["robot"], e["plant"], e["params"], cfg, e["qpos0"], key,
+                                                sole_centres=e["centres"]), jax.random.PRNGKey(0))
+    assert calls == {"forward": 1, "control": 2}
+    assert out["t"].shape == (cfg.n_control,) == (3,) and out["qpos"].shape == (3, e["plant"].mjx_model.nq)
