@@ -140,7 +140,6 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres, polygons=polys)
 
 
-
 def evaluation_window(t, cfg):
     period = 1.0 / 0.15
     return (t >= cfg.settle) & (t <= cfg.settle + 3 * period)

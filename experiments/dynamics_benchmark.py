@@ -214,12 +214,13 @@ def main(argv=None):
     # jit argument (its ~125 array leaves are flattened at every call) and closed over, as
     # in a compiled control loop.
     one = jax.tree_util.tree_map(lambda x: x[0], _random_states(robot, 1, rng, dtype))
-    t_single = t_closed = float("nan")
+    single_us = closed_us = None  # --no-single
     if not args.no_single:
         _, t_single, _ = _time(D.whole_body_bundle, (robot, one), repeats * 20)
         _, t_closed, _ = _time(lambda st: D.whole_body_bundle(robot, st), (one,), repeats * 20)
-        print(f"single unbatched bundle call: {t_single * 1e6:.1f} us (robot as argument), "
-              f"{t_closed * 1e6:.1f} us (robot closed over)")
+        single_us, closed_us = t_single * 1e6, t_closed * 1e6
+        print(f"single unbatched bundle call: {single_us:.1f} us (robot as argument), "
+              f"{closed_us:.1f} us (robot closed over)")
     header = f"{'batch':>7} | {'bundle compile s':>16} | {'bundle run ms':>13} | {'bundle samples/s':>16} | " \
              f"{'mjx.forward compile s':>21} | {'forward run ms':>14} | {'forward samples/s':>17} | {'ratio':>6} | {'roofline':>8}"
     print(header)
@@ -230,8 +231,8 @@ def main(argv=None):
                 mujoco=mujoco.__version__, dtype=str(dtype), python=platform.python_version(),
                 bundle="mass_matrix + bias_forces + frame_jacobian(l_sole, r_sole) + centroidal_momentum_matrix",
                 peer="mjx.forward, contacts and constraints disabled", bytes_out_per_sample=bytes_per_sample,
-                peak_bandwidth_bytes_per_s=bw, single_call_us=None if args.no_single else t_single * 1e6,
-                single_call_closed_over_us=None if args.no_single else t_closed * 1e6)
+                peak_bandwidth_bytes_per_s=bw, single_call_us=single_us,
+                single_call_closed_over_us=closed_us)
     for n in batches:
         st = _random_states(robot, n, rng, dtype)
         c_b, t_b, comp_b = _time(bundle, (robot, st), repeats)

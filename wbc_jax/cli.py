@@ -389,9 +389,9 @@ def _check_with(check, *args):
 def _run_actuation_study(args, argv):
     _check_robot(args.robot)
     _positive(args, "duration", "log_duration")
-    from experiments.double_support import check_duration
+    from experiments.double_support import check_arguments
 
-    _check_with(check_duration, args.duration)
+    _check_with(check_arguments, args)  # as `python -m experiments.actuation_study` checks its options
     _apply_device_and_precision(args)
     out = _out_dir(args.out)
 
