@@ -4,6 +4,8 @@
 # named in STEPS (default: all, in this order) under one overall time budget, each with its own
 # limit, writing logs and JSON into OUT (default results/gpu) after each step.
 #   STEPS="dyn qp ident loopc closed probe study tune" BUDGET=560 OUT=results/gpu bash scripts/gpu_benchmarks.sh
+# Per-step knobs: DYN_S DYN_BATCHES DYN_ARGS (default "--profile 8192 --ablations 8192"; empty skips both),
+# CLOSED_S CLOSED_BATCHES, STUDY_S SIZE DUR CHUNK, TUNE_S.
 set -u
 OUT=${OUT:-results/gpu}; mkdir -p "$OUT"
 STEPS=${STEPS:-"dyn qp ident loopc closed probe"}
@@ -24,7 +26,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu.txt 2>&1; cat $
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 for s in $STEPS; do
 case $s in
-dyn) step dynamics ${DYN_S:-200} python3 -m experiments.dynamics_benchmark --robot $R --batch ${DYN_BATCHES:-1 64 1024 8192 32768} --no-estimation --profile 8192 --ablations 8192 --out $OUT/dynamics_benchmark_h100.json ;;
+dyn) step dynamics ${DYN_S:-200} python3 -m experiments.dynamics_benchmark --robot $R --batch ${DYN_BATCHES:-1 64 1024 8192 32768} --no-estimation ${DYN_ARGS---profile 8192 --ablations 8192} --out $OUT/dynamics_benchmark_h100.json ;;
 ident) step ident 150 python3 -m identification.benchmark --robot $R --out $OUT/inertial_benchmark_h100.json ;;
 loopc) step loopc 120 python3 -m experiments.loop_components_benchmark --robot $R --batches 1,4096 --float32 --out $OUT/loop_components_h100.json ;;
 qp) step qp 100 python3 -m experiments.qp_benchmark --robot $R --batch 1 16 256 1024 4096 --float32 --out $OUT/qp_benchmark_h100.json ;;
