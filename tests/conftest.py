@@ -12,10 +12,10 @@ os.environ.setdefault("WBC_JAX_TEST_JAX_CACHE", str(Path(__file__).resolve().par
                                                      / "jax_compilation"))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["WBC_JAX_TEST_JAX_CACHE"])
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-# The suite's programs run once, on tiny inputs, so compiling them costs far more than running them:
-# JAX's documented switch to skip most of XLA's optimization (LLVM at -O0, no expensive passes) cuts
-# the suite's compilation by about 40 % (subprocesses, notebook kernels included). Set it to 0 to test
-# the optimized programs.
+# The suite's programs run once, on tiny inputs, so compiling them costs far more than running them.
+# JAX's switch jax_disable_most_optimizations skips most of XLA's optimization (LLVM at -O0, no
+# expensive passes): about 40 % less compilation in the suite (subprocesses and notebook kernels
+# inherit it). Set it to 0 to test the optimized programs.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
