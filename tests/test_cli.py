@@ -47,7 +47,8 @@ TINY = {
     ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
                                   "--contact-cases", "4", "--simulator", "prescribed"],  # no MJX compilation
-    ("bench", "loop-components"): ["--batch", "1", "--cases", "plant_step,control_step,svd_6x12_default"],
+    # (no plant_step: one more MJX step to compile; the harness is the same for every case)
+    ("bench", "loop-components"): ["--batch", "1", "--cases", "control_step,svd_6x12_default"],
 }
 SUBCOMMANDS = [("models", "list"), ("models", "build"), ("models", "inspect"), ("run", "double-support"),
                ("run", "four-contacts"), ("run", "counterexample"), ("run", "actuation-study"),
@@ -261,8 +262,8 @@ def test_study_and_benchmark_examples():
     assert _run_record(noise)["options"]["cases"] == 6
     rows = json.loads((loopc / "loop_components.json").read_text())["rows"]
     cases = {r["case"] for r in rows}
-    assert cases == {"plant_step", "control_step", "svd_6x12_default"} and all(r["batch"] == 1 for r in rows)
-    assert all(r["ms_per_call"] > 0 for r in rows if r["case"] in ("plant_step", "control_step"))
+    assert cases == {"control_step", "svd_6x12_default"} and all(r["batch"] == 1 for r in rows)
+    assert all(r["ms_per_call"] > 0 for r in rows)
     rows = json.loads((closed / "closed_loop_benchmark.json").read_text())["rows"]
     assert [r["batch"] for r in rows] == [1] and rows[0]["duration_s"] == pytest.approx(0.02)
     assert rows[0]["sim_seconds_per_wall_second"] > 0 and rows[0]["fell_fraction"] == 0.0
