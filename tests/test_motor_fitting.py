@@ -16,15 +16,14 @@ from identification import motors as IM
 from wbc_jax import actuation as A
 
 ROOT = Path(__file__).resolve().parents[1]
-# These tests run their fits for many iterations on large logs, so they run faster with XLA's
-# optimizations than without (tests/conftest.py turns most of them off for the rest of the suite).
-OPTIMIZED = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "0"}
 RIGHT_LEG = ("r_hip_pitch", "r_hip_roll", "r_hip_yaw", "r_knee", "r_ankle_pitch", "r_ankle_roll")
 TORSO = A.ICUB_TORSO_JOINTS
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _optimized():
+    """XLA's optimizations on for this module (tests/conftest.py turns most of them off for the
+    rest of the suite): its fits run many iterations on long logs, so running outweighs compiling."""
     before = jax.config.read("jax_disable_most_optimizations")
     jax.config.update("jax_disable_most_optimizations", False)
     yield
@@ -308,7 +307,8 @@ def test_log_file_round_trip_and_file_errors(tmp_path, small_log):
 # --- command line --------------------------------------------------------------------------------
 
 def _cli(*args):
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), **OPTIMIZED)
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               JAX_DISABLE_MOST_OPTIMIZATIONS="0")  # optimized, as the module (_optimized)
     return subprocess.run([sys.executable, "-m", "identification.motors", *map(str, args)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=300)
 
