@@ -148,20 +148,3 @@ def run_notebook(path, results, monkeypatch):
                             ).execute()
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
     assert not errors, errors[0].get("evalue")
-
-
-# The order in which the two xdist workers take the test files (scripts/test.sh runs
-# ``--dist loadfile --no-loadscope-reorder``): longest first, so that the suite does not end on one
-# long file while the other worker idles. test_cli.py leads: it starts the slow examples in
-# subprocesses that then run beside every other file. Measured CPU-bound times on a 2-core machine,
-# in seconds: cli 430-460, identification 190-220, closed_loop_actuation 110-200, sweep 190-215,
-# dynamics_identities 175, motor_fitting 110-130, models 90, control 75; the rest under 60 s each
-# (files not listed keep their alphabetical order, after these).
-FILE_ORDER = ("test_cli.py", "test_identification.py", "test_sweep.py", "test_closed_loop_actuation.py",
-              "test_dynamics_identities.py", "test_motor_fitting.py", "test_models.py", "test_control.py",
-              "test_qp.py", "test_counterexample.py", "test_estimation.py", "test_contacts.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(FILE_ORDER)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(FILE_ORDER)))  # stable: order within a file kept
