@@ -1,7 +1,8 @@
 """Speed of the QP controller: per-step solve time at batch 1 and per-robot throughput.
 
     python -m experiments.qp_benchmark [--robot NAME_OR_MJCF] [--batch 1 16 256 4096] [--iters 30]
-                                       [--float32] [--repeats 20] [--out results/qp_benchmark.json]
+                                       [--float32] [--repeats 20] [--ablate-iters 1 10]
+                                       [--out results/qp_benchmark.json]
 
 Problems: the two-foot QP-TSID of :mod:`wbc_jax.control.qp_tsid` (``nx = nv + 12``
 variables, ``nv - n + 12`` equalities, ``2 n + 34`` inequalities: 50, 18, 98 for the
@@ -18,6 +19,10 @@ of ``--repeats`` calls, ``block_until_ready``):
 * ``step``: the whole controller step for ``B`` robots: the model quantities
   (:func:`wbc_jax.dynamics.controller_quantities`: M, h, contact Jacobians, CoM), building
   the QP and solving it (:func:`wbc_jax.control.qp_tsid.qp_tsid`).
+
+``--ablate-iters K ...`` times the solve again at the largest batch with ``K`` iterations
+instead of ``--iters`` (same problems): the difference splits the solve into its fixed part
+(scaling, elimination of the equalities, start, status) and its cost per iteration.
 
 Printed as a table (microseconds per call and per robot); ``--out`` gets the JSON with the
 device, jax version, dtype, sizes and every number. Solved fraction per batch is reported.
@@ -52,6 +57,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--ablate-iters", type=int, nargs="*", default=[],
+                    help="iteration counts to time the solve with at the largest batch")
     ap.add_argument("--out", default="results/qp_benchmark.json")
     args = ap.parse_args(argv)
     if not args.float32:
@@ -146,8 +153,23 @@ def main(argv=None):
         print(f"{B:>6} {row['solve_us_per_call']:>14.1f} {row['solve_us_per_robot']:>15.3f} "
               f"{row['step_us_per_call']:>13.1f} {row['step_us_per_robot']:>14.3f} {solved:>7.3f}  "
               + " ".join(f"{k} {v}" for k, v in counts.items() if v))
+    ablation = []
+    if args.ablate_iters:
+        B = max(args.batch)
+        p = build_b(states(B, seed=B))
+        for k in sorted(set(args.ablate_iters) | {args.iters}):
+            solve_k = jax.jit(jax.vmap(lambda q, k=k: QP.solve_qp(q.H, q.g, q.A, q.b, q.C, q.d, iters=k,
+                                                                  nullspace=(q.x0, q.Z)).x))
+            ablation.append(dict(batch=B, iters=k, solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats)))
+        if len(ablation) > 1:
+            (k0, t0), (k1, t1) = [(a["iters"], a["solve_us_per_call"]) for a in (ablation[0], ablation[-1])]
+            per_iter = (t1 - t0) / (k1 - k0)
+            print(f"batch {B}: " + ", ".join(f"{a['iters']} iterations {a['solve_us_per_call']:.1f} us"
+                                             for a in ablation)
+                  + f"; per iteration {per_iter:.1f} us per call ({per_iter / B:.4f} us per robot), "
+                  f"fixed part {t0 - k0 * per_iter:.1f} us per call")
     out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
-               rows=rows, device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
+               rows=rows, iteration_ablation=ablation, device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                jax=jax.__version__)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
