@@ -80,6 +80,34 @@ def test_kkt_conditions_at_solution():
     assert np.max(z * slack) <= 1e-6
 
 
+def test_large_multipliers_are_solved():
+    """Active constraints with multipliers near 1e5 (in the solver's scaled units): an absolute
+    complementarity bound of 1e-8 would need z/s near 1e18, past where the Cholesky factor of
+    the Newton system breaks down, and the problems would end at the iteration limit although
+    their iterates are exact. The status test is relative to the objective (module doc, 6).
+    Known solution: x = -Ca^T z for H = I, g = 0 and the rows Ca active."""
+    rng = np.random.default_rng(0)
+    n, ma, mi = 8, 6, 6
+    probs, xs = [], []
+    for _ in range(6):
+        Ca = rng.normal(size=(ma, n))
+        Ca /= np.linalg.norm(Ca, axis=1, keepdims=True)
+        Ci = rng.normal(size=(mi, n))
+        Ci /= np.linalg.norm(Ci, axis=1, keepdims=True)
+        z = 1e5 * rng.uniform(0.5, 1.5, ma)
+        x = -Ca.T @ z
+        C = np.vstack([Ca, Ci])
+        d = np.concatenate([Ca @ x, Ci @ x + 1e5 * rng.uniform(0.5, 1.0, mi)])
+        probs.append((np.eye(n), np.zeros(n), np.zeros((0, n)), np.zeros(0), C, d))
+        xs.append(x)
+    res = jax.jit(jax.vmap(solve_qp))(*stack(probs))
+    assert np.all(np.asarray(res.status) == SOLVED), np.asarray(res.status)
+    for k, x in enumerate(xs):
+        assert np.max(np.abs(np.asarray(res.x[k]) - x)) <= 1e-12 * np.max(np.abs(x)), k
+        np.testing.assert_allclose(np.asarray(res.z[k, :ma]), -np.linalg.lstsq(probs[k][4][:ma].T, x, rcond=None)[0],
+                                   rtol=1e-9)
+
+
 def test_two_sided_rows_and_switched_off_rows():
     H, g, A, b, C, d = problem(5)
     r = np.random.default_rng(5)

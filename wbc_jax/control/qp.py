@@ -56,14 +56,20 @@ Algorithm
    ``z``: per iteration one Cholesky factorization of ``Q + G^T diag(z/s) G`` (``n x n``) and
    two pairs of triangular solves. A **fixed** number of iterations ``iters`` (static): no
    data-dependent Python control flow, the same work for every problem of a batch; once a
-   problem has converged its iterate is frozen (a zero step), and a step that would be
-   non-finite is not taken.
+   problem has converged past the status test below (residuals under ``1e-3 tol``, mean
+   complementarity under ``1e-5 tol`` absolute) its iterate is frozen (a zero step), and a
+   step that would be non-finite (the factorization breaking down as ``z/s`` grows) is not
+   taken.
 5. **Warm start** (``warm=QPWarmStart(x, z)``, e.g. the previous control step's solution
    carried in a ``lax.scan``): ``w`` from ``x``, ``s = max(h - G w, theta)``,
    ``z = max(z, theta)`` with ``theta = 1e-3`` (in scaled units, so that the start stays
    inside the cone). Cold start: the CVXOPT-style initial point from one least-squares solve.
 6. **Status** (int32): ``SOLVED`` when the scaled primal residual, dual residual and mean
-   complementarity are below ``tol`` (default ``1e-8`` in float64, ``1e-4`` in float32);
+   complementarity are below ``tol`` (default ``1e-8`` in float64, ``1e-4`` in float32),
+   each relative to its own scale in the scaled reduced problem: the primal residual to
+   ``1 +`` its largest right-hand side, the dual residual to ``1 +`` its largest gradient
+   term (linear cost or ``G^T z``), the mean complementarity ``s^T z / m`` to
+   ``max(1, |objective|)``;
    ``INFEASIBLE`` when the equalities are contradictory or the final multipliers give a
    Farkas certificate of the inequalities (``z >= 0``, ``||G^T z|| <= c ||z||_1`` with
    ``c = max(1e-6, 10 tol)``,
@@ -192,11 +198,17 @@ def _ipm(Q, c, G, h, tol):
         mu = jnp.sum(s * z) / max(m, 1)
         return rd, rp, mu
 
-    def converged(w, s, z, tol=tol, mu_tol=tol):
+    def converged(w, s, z, tol=tol, mu_tol=tol, relative=True):
         rd, rp, mu = residuals(w, s, z)
         cn = 1.0 + jnp.maximum(jnp.max(jnp.abs(c), initial=0.0), jnp.max(jnp.abs(G.T @ z), initial=0.0))
+        # The status asks for the complementarity relative to the objective's magnitude (as
+        # the residuals are to theirs): an absolute bound would ask, with large multipliers,
+        # for slacks below what the Newton system resolves (z / s beyond 1e15 in float64),
+        # and the iterations would stop, by rounding, just above or below it. The iterations
+        # themselves go on to the absolute bound (or the first non-finite step).
+        mu_scale = jnp.maximum(1.0, jnp.abs(0.5 * w @ (Q @ w) + c @ w)) if relative else 1.0
         return (jnp.max(jnp.abs(rp), initial=0.0) <= tol * hn) & (jnp.max(jnp.abs(rd), initial=0.0) <= tol * cn) & \
-            (mu <= mu_tol)
+            (mu <= mu_tol * mu_scale)
 
     def max_step(v, dv):
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
@@ -226,7 +238,7 @@ def _ipm(Q, c, G, h, tol):
         dw, ds, dz = (jnp.where(good, v, 0.0) for v in (dw, ds, dz))
         w, s, z = w + a * dw, s + a * ds, z + a * dz
         s, z = jnp.maximum(s, jnp.finfo(dtype).tiny), jnp.maximum(z, jnp.finfo(dtype).tiny)
-        done = done | converged(w, s, z, 1e-3 * tol, 1e-5 * tol)
+        done = done | converged(w, s, z, 1e-3 * tol, 1e-5 * tol, relative=False)
         return (w, s, z, done), None
 
     return body, converged
