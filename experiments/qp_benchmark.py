@@ -49,32 +49,18 @@ def _median_time(fn, args, repeats):
     return float(np.median(ts))
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name, URDF or generated MJCF path")
-    ap.add_argument("--feet", nargs=2, default=["l_sole_contact", "r_sole_contact"])
-    ap.add_argument("--batch", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096])
-    ap.add_argument("--iters", type=int, default=30)
-    ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--float32", action="store_true")
-    ap.add_argument("--ablate-iters", type=int, nargs="*", default=[],
-                    help="iteration counts to time the solve with at the largest batch")
-    ap.add_argument("--out", default="results/qp_benchmark.json")
-    args = ap.parse_args(argv)
-    if not args.float32:
-        jax.config.update("jax_enable_x64", True)
+def tsid_problems(robot, feet, dtype):
+    """``(states, problem, build)`` of the benchmark's problems (module doc) for ``robot`` (of
+    ``dtype``): ``states(B, seed)`` a batch of random states, ``problem(state)`` the model
+    quantities and keyword arguments of :func:`wbc_jax.control.qp_tsid.build_qp_tsid`,
+    ``build(state)`` the :class:`~wbc_jax.control.qp_tsid.QPTSIDProblem`."""
     import jax.numpy as jnp
 
     import wbc_jax
-    from wbc_jax.control import qp as QP
     from wbc_jax.control import qp_tsid as QT
     from wbc_jax.dynamics import controller_quantities, total_mass
 
-    dtype = jnp.float32 if args.float32 else jnp.float64
-    robot = wbc_jax.load_robot(args.robot).astype(dtype)
-    n, nv = robot.n_joints, robot.nv
-    feet = tuple(args.feet)
-    sizes = QT.qp_sizes(nv, n, (QT.SURFACE, QT.SURFACE))
+    n = robot.n_joints
     m = robot.mj_model
     q_home = np.asarray(m.key_qpos[0][7:] if m.nkey else np.zeros(n))
     tau_max = jnp.asarray(QT.torque_limits(robot), dtype)
@@ -114,6 +100,35 @@ def main(argv=None):
     def build(state):
         M, h, Jc, Jdn, kw = problem(state)
         return QT.build_qp_tsid(M, h, Jc, Jdn, jnp.ones(2, bool), n, **kw)
+
+    return states, problem, build
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name, URDF or generated MJCF path")
+    ap.add_argument("--feet", nargs=2, default=["l_sole_contact", "r_sole_contact"])
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096])
+    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--ablate-iters", type=int, nargs="*", default=[],
+                    help="iteration counts to time the solve with at the largest batch")
+    ap.add_argument("--out", default="results/qp_benchmark.json")
+    args = ap.parse_args(argv)
+    if not args.float32:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import wbc_jax
+    from wbc_jax.control import qp as QP
+    from wbc_jax.control import qp_tsid as QT
+
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    robot = wbc_jax.load_robot(args.robot).astype(dtype)
+    n, nv = robot.n_joints, robot.nv
+    sizes = QT.qp_sizes(nv, n, (QT.SURFACE, QT.SURFACE))
+    states, problem, build = tsid_problems(robot, tuple(args.feet), dtype)
 
     def step(state):
         M, h, Jc, Jdn, kw = problem(state)
