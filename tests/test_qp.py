@@ -82,7 +82,7 @@ def test_kkt_conditions_at_solution():
 
 def test_large_multipliers_are_solved():
     """Active constraints with multipliers near 1e5 (in the solver's scaled units): an absolute
-    complementarity bound of 1e-8 would need z/s near 1e18, past where the Cholesky factor of
+    complementarity bound of 1e-8 would need z/s near 1e17, past where the Cholesky factor of
     the Newton system breaks down, and the problems would end at the iteration limit although
     their iterates are exact. The status test is relative to the objective (module doc, 6).
     Known solution: x = -Ca^T z for H = I, g = 0 and the rows Ca active."""
