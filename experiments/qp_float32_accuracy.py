@@ -50,6 +50,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     import wbc_jax
+    from wbc_jax.control import qp as QP
     from wbc_jax.control import qp_tsid as QT
 
     from experiments.qp_benchmark import tsid_problems
@@ -92,7 +93,7 @@ def main(argv=None):
           f"device {out['device']}; jax {jax.__version__}")
     for name, (tau, x, status) in runs.items():
         tau, x, status = np.asarray(tau, np.float64), np.asarray(x, np.float64), np.asarray(status)
-        row = dict(solved=int(np.sum(status == 0)))
+        row = dict(solved=int(np.sum(status == QP.SOLVED)))
         if name != "float64":
             row.update(tau_rel_err=stats(rel(tau, tau64)), acc_rel_err=stats(rel(x[:, :nv], x64[:, :nv])),
                        force_rel_err=stats(rel(x[:, nv:], x64[:, nv:])))
