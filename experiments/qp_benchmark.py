@@ -57,6 +57,7 @@ def tsid_problems(robot, feet, dtype):
     import jax.numpy as jnp
 
     import wbc_jax
+    from wbc_jax._precision import full_float32_matmuls
     from wbc_jax.control import qp_tsid as QT
     from wbc_jax.dynamics import controller_quantities, total_mass
 
@@ -84,6 +85,7 @@ def tsid_problems(robot, feet, dtype):
                                   base_velocity=jnp.asarray(0.3 * r.normal(size=(B, 6)), dtype),
                                   joint_velocities=jnp.asarray(0.3 * r.normal(size=(B, n)), dtype))
 
+    @full_float32_matmuls  # as the closed loop computes them (no TensorFloat-32 on GPUs)
     def problem(state):
         qq = controller_quantities(robot, state, feet)
         Jc = jnp.concatenate([qq["J"][f] for f in feet])

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wbc_jax.control.qp import BAD_INPUT, INFEASIBLE, SOLVED, QPWarmStart, solve_qp, two_sided
+from wbc_jax.control.qp import _ipm, BAD_INPUT, INFEASIBLE, SOLVED, QPWarmStart, solve_qp, two_sided
 from wbc_jax.errors import ShapeError
 
 proxsuite = pytest.importorskip("proxsuite")
@@ -106,6 +106,25 @@ def test_large_multipliers_are_solved():
         assert np.max(np.abs(np.asarray(res.x[k]) - x)) <= 1e-12 * np.max(np.abs(x)), k
         np.testing.assert_allclose(np.asarray(res.z[k, :ma]), -np.linalg.lstsq(probs[k][4][:ma].T, x, rcond=None)[0],
                                    rtol=1e-9)
+
+
+def test_status_holds_every_row_to_its_own_scale():
+    """The status test at a hand-made iterate of min 1/2 w^2 - 2 w s.t. w <= 1, w <= 1e7: ``w``
+    past the first bound by 1e-4, dual residual zero, complementarity 1e-12. A primal bound
+    relative to the largest right-hand side (1 + 1e7) would pass it; each row against its own
+    scale (module doc, 6) does not, and passes once the first row holds."""
+    Q, c = jnp.eye(1), jnp.array([-2.0])
+    G, h = jnp.ones((2, 1)), jnp.array([1.0, 1e7])
+    _, converged = _ipm(Q, c, G, h, 1e-8)
+
+    def at(excess):
+        w = jnp.array([1.0 + excess])
+        z = jnp.array([1.0 - excess, 1e-20])  # Q w + c + G'z = 0
+        s = jnp.array([1e-12, 1e7 - 1.0 - excess])
+        return bool(converged(w, s, z))
+
+    assert not at(1e-4)
+    assert at(0.0)
 
 
 def test_two_sided_rows_and_switched_off_rows():

@@ -121,6 +121,23 @@ def test_inactive_contact_has_zero_wrench(setup):
         assert np.max(np.abs(x[k] - x_ref)) <= 1e-6 * (1 + np.max(np.abs(x_ref)))
 
 
+def test_iterate_at_iteration_limit_is_used_only_if_every_row_holds():
+    """The test that lets an iterate at the iteration limit be used (module doc, fallback):
+    each normalized row against ``1 +`` its own bound, so a 5e4 N m effort limit in the same
+    problem does not excuse a friction row violated by 1e-3 (a bound relative to the largest
+    right-hand side would: 10 tol (1 + 5e4) = 5e-2). Rows switched off (d = inf) are not tested."""
+    n = 3
+    prob = QT.QPTSIDProblem(H=jnp.eye(n), g=jnp.zeros(n), A=jnp.array([[0.0, 0.0, 2.0]]), b=jnp.array([2.0]),
+                            C=jnp.array([[3.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]]),
+                            d=jnp.array([0.0, 5e4, jnp.inf]), T=jnp.eye(n), t0=jnp.zeros(n), tau_max=jnp.ones(n))
+    rel = 10 * QP.default_tol(jnp.float64)
+    ok = lambda x: bool(QT._rows_accurate(prob, jnp.asarray(x), rel))  # noqa: E731
+    assert ok([0.0, 5e4, 1.0])  # every row holds; the switched-off row 'violated' by 5e4
+    assert not ok([1e-3, 0.0, 1.0])  # friction-like row 0: 1e-3 past its bound (normalized: 3 x_0 <= 0)
+    assert ok([5e-8, 0.0, 1.0])  # 5e-8 past it: within 10 tol = 1e-7
+    assert not ok([0.0, 0.0, 1.001])  # the equality row off by 1e-3
+
+
 def test_infeasible_task_set_is_reported(setup):
     """A CoP kept 6 cm from every border of a 9.5 cm wide sole, with f_z >= 1 N: no wrench
     satisfies it; ProxQP agrees. The fallback torque is finite and within the limits."""

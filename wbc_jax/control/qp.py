@@ -66,8 +66,8 @@ Algorithm
    inside the cone). Cold start: the CVXOPT-style initial point from one least-squares solve.
 6. **Status** (int32): ``SOLVED`` when the scaled primal residual, dual residual and mean
    complementarity are below ``tol`` (default ``1e-8`` in float64, ``1e-4`` in float32),
-   each relative to its own scale in the scaled reduced problem: the primal residual to
-   ``1 +`` its largest right-hand side, the dual residual to ``1 +`` its largest gradient
+   each relative to its own scale in the scaled reduced problem: each row's primal residual
+   to ``1 + max(|h_i|, s_i)`` (its own right-hand side or slack), the dual residual to ``1 +`` its largest gradient
    term (linear cost or ``G^T z``), the mean complementarity ``s^T z / m`` to
    ``max(1, |objective|)``;
    ``INFEASIBLE`` when the equalities are contradictory or the final multipliers give a
@@ -189,7 +189,6 @@ def _ipm(Q, c, G, h, tol):
     n = Q.shape[0]
     m = G.shape[0]
     dtype = Q.dtype
-    hn = 1.0 + jnp.max(jnp.abs(h), initial=0.0)
     w = jnp.zeros(n, dtype)
 
     def residuals(w, s, z):
@@ -207,7 +206,9 @@ def _ipm(Q, c, G, h, tol):
         # and the iterations would stop, by rounding, just above or below it. The iterations
         # themselves go on to the absolute bound (or the first non-finite step).
         mu_scale = jnp.maximum(1.0, jnp.abs(0.5 * w @ (Q @ w) + c @ w)) if relative else 1.0
-        return (jnp.max(jnp.abs(rp), initial=0.0) <= tol * hn) & (jnp.max(jnp.abs(rd), initial=0.0) <= tol * cn) & \
+        # Each row's primal residual against its own scale: a global one (1 + max |h|) lets a
+        # row with a huge bound (a 5e4 N m effort limit) loosen the test of every other row.
+        return (jnp.all(jnp.abs(rp) <= tol * (1.0 + jnp.maximum(jnp.abs(h), s)))) & (jnp.max(jnp.abs(rd), initial=0.0) <= tol * cn) & \
             (mu <= mu_tol * mu_scale)
 
     def max_step(v, dv):

@@ -64,7 +64,8 @@ complement ``D Jc M^-1 Jc^T D + (I - D)``), so the interior-point iterations wor
 variables (32 for the iCub) instead of ``nx``.
 
 Safe fallback: when the QP is not solved (``status`` of :mod:`wbc_jax.control.qp`: bad
-input, infeasible, or iteration limit with a primal residual above ``10 tol`` relative,
+input, infeasible, or iteration limit with a constraint row violated by more than ``10 tol``
+relative to ``1 +`` its own bound (rows normalized),
 ``tol`` of :func:`wbc_jax.control.qp.default_tol`: 1e-7 in float64, 1e-3 in float32),
 ``ok = False`` and the torque is ``clip(h_j, -tau_max, tau_max)`` with ``nudot = 0``, ``f = 0``
 (the output of the torque formula at zero acceleration and contact force, as in
@@ -82,6 +83,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wbc_jax._precision import full_float32_matmuls
 from wbc_jax.control import qp as QP
 from wbc_jax.control.distribution import centroidal_wrench_map
 from wbc_jax.contacts import rectangle_wrench_cone, pyramid_mu
@@ -190,6 +192,7 @@ class QPTSIDProblem(NamedTuple):
     Z: Any = None  # (nx, n) its derivative with respect to tau: a basis of the null space of A
 
 
+@full_float32_matmuls
 def qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, warm: QP.QPWarmStart | None = None, iters: int = 30,
             **kw) -> QPTSIDResult:
     """Joint torques of the inequality-constrained TSID (module doc), for one robot.
@@ -202,15 +205,31 @@ def qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, warm: QP.QPWarmStart 
     return solve_qp_tsid(prob, jnp.asarray(M).shape[0], warm=warm, iters=iters)
 
 
+def _rows_accurate(prob: QPTSIDProblem, x, rel):
+    """Whether every constraint row holds at ``x`` to ``rel`` relative to its own bound: rows
+    normalized, ``|A_i x - b_i| <= rel (1 + |b_i|)`` and ``C_i x - d_i <= rel (1 + |d_i|)`` over
+    the rows switched on (finite ``d_i``)."""
+    def norm(M):
+        r = jnp.sqrt(jnp.sum(M * M, axis=1))
+        return jnp.where(r > 0, r, 1.0)
+
+    rA, rC = norm(prob.A), norm(prob.C)
+    on = jnp.isfinite(prob.d)
+    d = jnp.where(on, prob.d, 0.0) / rC
+    b = prob.b / rA
+    eq = jnp.abs(prob.A @ x / rA - b) <= rel * (1.0 + jnp.abs(b))
+    ineq = (prob.C @ x / rC - d <= rel * (1.0 + jnp.abs(d))) | ~on
+    return jnp.all(eq) & jnp.all(ineq)
+
+
+@full_float32_matmuls
 def solve_qp_tsid(prob: QPTSIDProblem, nv: int, warm=None, iters: int = 30) -> QPTSIDResult:
     """Solve a :class:`QPTSIDProblem` and apply the fallback of the module doc."""
     ns = None if prob.Z is None else (prob.x0, prob.Z)
     res = QP.solve_qp(prob.H, prob.g, prob.A, prob.b, prob.C, prob.d, warm, iters=iters, nullspace=ns)
     clean = lambda a: jnp.where(jnp.isfinite(a), a, 0.0)  # noqa: E731
-    scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(clean(prob.b))), jnp.max(jnp.abs(clean(prob.d))))
-    rel = 10 * QP.default_tol(res.x.dtype)
-    used = res.ok | ((res.status == QP.MAX_ITER) & (res.primal_residual <= rel * scale))
     x = res.x
+    used = res.ok | ((res.status == QP.MAX_ITER) & _rows_accurate(prob, x, 10 * QP.default_tol(x.dtype)))
     nudot, f = x[:nv], x[nv:]
     tau = prob.T @ x + prob.t0
     tm = prob.tau_max
@@ -223,6 +242,7 @@ def solve_qp_tsid(prob: QPTSIDProblem, nv: int, warm=None, iters: int = 30) -> Q
     return QPTSIDResult(tau, nudot, f, res.ok, used, res)
 
 
+@full_float32_matmuls
 def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence[str], points, rotations, rectangles,
                   com, f_grav, hdot_star, qdd_star, tau_max, mu, f_min=0.0, cop_margin=0.0, contact_weights=None,
                   wrench_des=None, weights: QPTSIDWeights | None = None, tasks: Sequence = (),
