@@ -67,9 +67,9 @@ Algorithm
 6. **Status** (int32): ``SOLVED`` when the scaled primal residual, dual residual and mean
    complementarity are below ``tol`` (default ``1e-8`` in float64, ``1e-4`` in float32),
    each relative to its own scale in the scaled reduced problem: each row's primal residual
-   to ``1 + max(|h_i|, s_i)`` (its own right-hand side or slack), the dual residual to ``1 +`` its largest gradient
-   term (linear cost or ``G^T z``), the mean complementarity ``s^T z / m`` to
-   ``max(1, |objective|)``;
+   to ``1 + max(|h_i|, s_i)`` (its own right-hand side or slack), the dual residual to
+   ``1 +`` its largest gradient term (linear cost or ``G^T z``), the mean complementarity
+   ``s^T z / m`` to ``max(1, |objective|)``;
    ``INFEASIBLE`` when the equalities are contradictory or the final multipliers give a
    Farkas certificate of the inequalities (``z >= 0``, ``||G^T z|| <= c ||z||_1`` with
    ``c = max(1e-6, 10 tol)``,
@@ -208,8 +208,8 @@ def _ipm(Q, c, G, h, tol):
         mu_scale = jnp.maximum(1.0, jnp.abs(0.5 * w @ (Q @ w) + c @ w)) if relative else 1.0
         # Each row's primal residual against its own scale: a global one (1 + max |h|) lets a
         # row with a huge bound (a 5e4 N m effort limit) loosen the test of every other row.
-        return (jnp.all(jnp.abs(rp) <= tol * (1.0 + jnp.maximum(jnp.abs(h), s)))) & (jnp.max(jnp.abs(rd), initial=0.0) <= tol * cn) & \
-            (mu <= mu_tol * mu_scale)
+        primal = jnp.all(jnp.abs(rp) <= tol * (1.0 + jnp.maximum(jnp.abs(h), s)))
+        return primal & (jnp.max(jnp.abs(rd), initial=0.0) <= tol * cn) & (mu <= mu_tol * mu_scale)
 
     def max_step(v, dv):
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)

@@ -209,11 +209,7 @@ def _rows_accurate(prob: QPTSIDProblem, x, rel):
     """Whether every constraint row holds at ``x`` to ``rel`` relative to its own bound: rows
     normalized, ``|A_i x - b_i| <= rel (1 + |b_i|)`` and ``C_i x - d_i <= rel (1 + |d_i|)`` over
     the rows switched on (finite ``d_i``)."""
-    def norm(M):
-        r = jnp.sqrt(jnp.sum(M * M, axis=1))
-        return jnp.where(r > 0, r, 1.0)
-
-    rA, rC = norm(prob.A), norm(prob.C)
+    rA, rC = QP._rownorm(prob.A), QP._rownorm(prob.C)
     on = jnp.isfinite(prob.d)
     d = jnp.where(on, prob.d, 0.0) / rC
     b = prob.b / rA
