@@ -45,13 +45,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 ROWS = ("a_true", "b_nominal", "b_true_x1.3", "b_true_x0.7", "c_fitted")
 DIAGNOSTIC_ROWS = ("d_true_plant_acceleration", "d_true_friction_x0.98", "d_true_k_s_50")
@@ -162,7 +163,7 @@ def run(args):
                control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, compile_s=t_compile, run_s=t_run,
                wall_s=time.perf_counter() - t0, batch=len(names), device=jax.devices()[0].device_kind,
                jax=jax.__version__)
-    (out / "actuation_study.json").write_text(json.dumps(doc, indent=2))
+    write_report(out / "actuation_study.json", doc)
     table = markdown_table(rows)
     (out / "actuation_study.md").write_text(table + "\n")
     np.savez_compressed(out / "logs.npz", rows=np.asarray(names), **{k: logs[k] for k in LOG_KEYS})

@@ -16,13 +16,13 @@ per batch ``compile_s``, ``run_s``, ``sim_seconds_per_wall_second`` (batch x dur
 from __future__ import annotations
 
 import argparse
-import json
 import platform
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 
 def _setup(args):
@@ -98,9 +98,7 @@ def run(args):
                   control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
                   device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                   n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    out = write_report(args.out, result)
     print(f"wrote {out}")
     return result
 

@@ -52,12 +52,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import time
 from pathlib import Path
 
 import mujoco
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 from models.counterexample import CounterexampleParams, counterexample_model
 from wbc_jax.errors import ModelError, ShapeError
@@ -513,7 +514,7 @@ def main(argv=None):
     else:
         metrics["plot"] = None
         print("matplotlib is not installed: skipped the plot (pip install matplotlib to get it)")
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_report(args.out / "metrics.json", metrics)
     f = metrics["tau_bound_formula"]
     print(f"tau bound, formula m g l / 6     : {f:.10f} N m")
     print(f"tau bound, statics (bisection)   : {metrics['tau_bound_static']:.10f} N m "

@@ -66,6 +66,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from wbc_jax._jsonfile import write_report
+
 
 def sole_polygons(robot):
     from wbc_jax.contacts import chebyshev_centre, sole_surface
@@ -321,8 +323,7 @@ def run(args):
                    **{k: v for k, v in ev.items() if k not in metrics}, **extra)
     mu = float(params.friction)
     metrics.update(controller=args.controller, friction=mu, **contact_quality(logs, polys, centres, mu))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_report(out / "metrics.json", metrics)
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     save_and_render(out, plant.mj_model, args)
     _plot(out / "double_support.png", t, logs, cop, polys)

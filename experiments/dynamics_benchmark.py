@@ -18,7 +18,6 @@ dynamics core undone (see :mod:`wbc_jax.dynamics._stages`).
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
@@ -26,6 +25,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 # Peak memory bandwidth (bytes/s) of known accelerators, for the roofline fraction.
 BANDWIDTH = {"H100": 3.35e12, "H200": 4.8e12, "A100": 2.0e12}
@@ -257,7 +258,7 @@ def main(argv=None):
               f"{row.get('forward_compile_s', float('nan')):>21.2f} | {row.get('forward_run_s', float('nan')) * 1e3:>14.3f} | "
               f"{row.get('forward_samples_per_s', float('nan')):>17.4g} | {row.get('ratio', float('nan')):>6.2f} | "
               f"{row.get('roofline_fraction', float('nan')):>8.2%}", flush=True)
-        results_path.write_text(json.dumps(dict(meta, results=rows), indent=2))
+        write_report(results_path, dict(meta, results=rows))
     if not args.no_split:
         print("per-stage split, run ms (each part timed alone with the stages it needs; "
               "'kinematics' = positions, motion subspaces, velocities, inertias):")
@@ -276,7 +277,7 @@ def main(argv=None):
             print(f"  {t * 1e6:9.1f} us  x{k:<4.0f} {name[:100]}")
         meta["profile"] = dict(batch=args.profile, device_time_s=total,
                                ops=[dict(name=n, time_s=t, count=k) for t, k, n in ops])
-        results_path.write_text(json.dumps(dict(meta, results=rows), indent=2))
+        write_report(results_path, dict(meta, results=rows))
     if args.ablations:
         st = _random_states(robot, args.ablations, rng, dtype)
         base = _time(bundle, (robot, st), repeats)[1]
@@ -291,7 +292,7 @@ def main(argv=None):
         print(f"ablations of the dynamics core, bundle at batch {args.ablations} (run ms): "
               + "; ".join(f"{k} {v * 1e3:.3f}" for k, v in abl.items()))
         meta["ablations"] = dict(batch=args.ablations, run_s=abl)
-        results_path.write_text(json.dumps(dict(meta, results=rows), indent=2))
+        write_report(results_path, dict(meta, results=rows))
     # Batched external-wrench estimation: all six F/T sensors, four wrench contacts (both
     # soles and both forearms), one per sub-tree.
     if not args.no_estimation and robot.ft_sensors:
@@ -316,7 +317,7 @@ def main(argv=None):
             c_e, t_e, _ = _time(estimate, (robot, st, acc, ft), repeats)
             est_rows.append(dict(batch=n, compile_s=c_e, run_s=t_e, samples_per_s=n / t_e))
             print(f"{n:>7} | compile {c_e:6.2f} s | run {t_e * 1e3:9.3f} ms | {n / t_e:10.4g} samples/s", flush=True)
-            results_path.write_text(json.dumps(dict(meta, results=rows, estimation=est_rows), indent=2))
+            write_report(results_path, dict(meta, results=rows, estimation=est_rows))
     print(f"wrote {results_path}")
     return rows
 

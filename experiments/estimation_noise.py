@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 BODIES = ("l_foot", "r_foot", "l_forearm", "r_forearm")
 
@@ -97,8 +98,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     out = run(a.cases, a.sigma_force, a.sigma_torque)
     print(json.dumps(out, indent=2))
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(out, indent=2))
+    write_report(a.out, out)
 
 
 if __name__ == "__main__":

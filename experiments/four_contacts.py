@@ -42,6 +42,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from wbc_jax._jsonfile import write_report
+
 from experiments.double_support import (add_actuation_arguments, add_render_arguments, contact_quality, foot_cops,
                                         parse_args_checked, plot_feet_cop, polygon_margin, save_and_render,
                                         set_friction, sole_polygons, torque_metrics)
@@ -194,8 +196,7 @@ def run(args):
     if "voltage" in logs:
         metrics.update(estimate_ok_fraction=float(np.mean(logs["estimate_ok"])),
                        actuation_ok_fraction=float(np.mean(logs["actuation_ok"])))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_report(out / "metrics.json", metrics)
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     save_and_render(out, e["plant"].mj_model, args)
     _plot(out / "four_contacts.png", t, fn_arm, args.arm_force, cop, polys, fsm)

@@ -20,13 +20,13 @@ Prints milliseconds per call and per robot, writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 N_REPEAT = 20
 
@@ -144,9 +144,7 @@ def run(args):
             print(f"batch {batch:6d} {name:28s} {msg}", flush=True)
     result = dict(precision="float32" if args.float32 else "float64", rows=rows, device=jax.devices()[0].device_kind,
                   jax=jax.__version__, mujoco=mujoco.__version__)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    out = write_report(args.out, result)
     print(f"wrote {out}")
     return result
 

@@ -31,12 +31,12 @@ device, jax version, dtype, sizes and every number. Solved fraction per batch is
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 
 def _median_time(fn, args, repeats):
@@ -188,8 +188,7 @@ def main(argv=None):
     out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
                rows=rows, iteration_ablation=ablation, device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                jax=jax.__version__)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+    write_report(args.out, out)
     print(f"wrote {args.out}")
     return out
 

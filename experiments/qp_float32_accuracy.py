@@ -27,11 +27,11 @@ Printed, and the JSON at ``--out`` (device, jax version, every number).
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import jax
 import numpy as np
+
+from wbc_jax._jsonfile import write_report
 
 
 def main(argv=None):
@@ -117,8 +117,7 @@ def main(argv=None):
                   f"{row['cost_rel_excess']['max']:.2e}; inequality violation {row['max_ineq_violation']:.2e}, "
                   f"equality residual {row['max_eq_residual']:.2e}; smallest Hessian eigenvalue (median) "
                   f"{row['hessian_min_eig_median']:.1e}")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+    write_report(args.out, out)
     print(f"wrote {args.out}")
     return out
 

@@ -36,6 +36,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from wbc_jax._jsonfile import write_report
+
 
 def run_one(controller, args):
     import jax.numpy as jnp
@@ -117,7 +119,7 @@ def main(argv=None):
         out[c], logs = run_one(c, args)
         np.savez_compressed(d / f"logs_{c}.npz", **logs)
         print(c, json.dumps(out[c], indent=1))
-    (d / "qp_vs_analytic.json").write_text(json.dumps(out, indent=2))
+    write_report(d / "qp_vs_analytic.json", out)
     print(f"wrote {d / 'qp_vs_analytic.json'}")
     return out
 

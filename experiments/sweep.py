@@ -387,7 +387,9 @@ def _atomic_write_bytes(path: Path, data: bytes):
 
 
 def _atomic_json(path: Path, obj):
-    _atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode())
+    from wbc_jax._jsonfile import write_report  # here: this module keeps jax unimported until the devices are set
+
+    write_report(path, obj, indent=1)
 
 
 def _npz_bytes(cols: dict) -> bytes:

@@ -21,9 +21,7 @@ JSON (with the device and the jax and mujoco versions).
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -194,12 +192,12 @@ def main(argv=None):
     d = normalize_design(load_design(args.design), size=args.size, duration=args.duration, robot=args.robot)
     import jax
 
+    from wbc_jax._jsonfile import write_report
+
     if d["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     res = run_baseline(d, expand_design(d), args.rollouts)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1))
+    out = write_report(args.out, res, indent=1)
     print(f"wrote {out}")
     return res
 

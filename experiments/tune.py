@@ -50,6 +50,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wbc_jax._jsonfile import write_report
+
 GAINS = ("com_omega", "com_damping_ratio", "angular_damping", "posture_kp", "posture_damping_ratio")
 HAND_GAINS = (8.0, 1.0, 10.0, 30.0, 1.0)
 COM_SCALE = 0.01
@@ -270,8 +272,7 @@ def run(args):
                heldout_per_model_before=None if before_per is None else np.asarray(before_per).tolist(),
                heldout_per_model_after=None if after_per is None else np.asarray(after_per).tolist())
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "tune.json").write_text(json.dumps(res, indent=1))
+    write_report(out / "tune.json", res, indent=1)
     print(json.dumps({k: res[k] for k in ("hand_gains", "tuned_gains", "heldout_loss_before", "heldout_loss_after",
                                           "heldout_improved_fraction", "heldout_full_solver_loss_before",
                                           "heldout_full_solver_loss_after")}, indent=1))

@@ -31,12 +31,10 @@ the statistics pass are the parts that profit).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
 import time
-from pathlib import Path
 
 # XLA:CPU with its multi-threaded Eigen pool dead-locked here in the batched MJX simulation
 # (every thread waiting inside jaxlib's LAPACK kernels, jax 0.10.2; the stall the dynamics
@@ -48,6 +46,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from wbc_jax._jsonfile import write_report  # noqa: E402
 
 
 def _log(msg):
@@ -320,9 +320,7 @@ def main(argv=None):
     res = run(a.samples, a.trajectories, a.held_out, tuple(b for b in a.blocks.split(",") if b), a.seed,
               contact_cases=a.contact_cases, robot_name=a.robot, simulator=a.simulator)
     print(table(res))
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2) + "\n")
+    out = write_report(a.out, res)
     print(f"wrote {out}")
 
 
