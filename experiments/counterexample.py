@@ -58,9 +58,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from wbc_jax._jsonfile import write_report
-
 from models.counterexample import CounterexampleParams, counterexample_model
+from wbc_jax._jsonfile import write_report
 from wbc_jax.errors import ModelError, ShapeError
 
 SYMMETRIC = np.array([1.0, 0.0, -1.0])  # (tau_1, tau_2, tau_3) = tau * SYMMETRIC (Appendix B.2)

@@ -19,8 +19,9 @@ Figures 9 and 10), ``DIR/logs.npz``, ``DIR/scene.mjb`` and, at batch 1 unless ``
 
 Metrics, besides those of :mod:`experiments.double_support`: ``fsm_states_visited`` (in
 order), ``arm_force_rel_error`` (worst ``|f_n - f_d| / f_d`` over both arms from 1 s after
-each arm's first contact to the end, plant contact forces; infinite when an arm never
-touched, ``null`` when the run ended within 1 s of a contact), ``feet_cop_shift_m`` (largest
+each arm's first contact to the end, plant contact forces; ``null`` when it cannot be
+measured: an arm never touched, and is then listed in ``arms_never_touched``, or the run ended
+within 1 s of a contact; :func:`arm_force_metrics`), ``feet_cop_shift_m`` (largest
 displacement of either foot's mean CoP between the 0.5 s before the first arm contact and the
 last 0.5 s), ``arm_force_N`` (mean normal force of each arm over its regulated window),
 ``contact_times_s``; ``actuation``, ``torque_tracking_rms_Nm`` and ``torque_estimation_rms_Nm``
@@ -42,11 +43,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from wbc_jax._jsonfile import write_report
-
 from experiments.double_support import (add_actuation_arguments, add_render_arguments, contact_quality, foot_cops,
                                         parse_args_checked, plot_feet_cop, polygon_margin, save_and_render,
                                         set_friction, sole_polygons, torque_metrics)
+from wbc_jax._jsonfile import write_report
 
 ELBOW_DELTA = -0.25
 POSTURE_RAMP = (0.5, 2.0)  # start and length (s) of the posture reference's ramp
@@ -125,10 +125,36 @@ def fsm_visited(fsm):
     return [int(fsm[0])] + [int(s) for a, s in zip(fsm[:-1], fsm[1:]) if s != a]
 
 
+def arm_force_metrics(t, fsm, fn_arm, f_d):
+    """The arm-force regulation metrics of one run from its logs (``t`` (T,), FSM states (T,),
+    arm normal forces ``fn_arm`` (T, 2) in the order left, right; ``f_d`` in N):
+    ``(arm_force_rel_error, arm_force_N, contact_times_s, arms_never_touched)``. The error is
+    the worst ``|f_n - f_d| / f_d`` over both arms from 1 s after each arm's first contact (the
+    FSM has that arm's force task) to the end; ``None`` when it cannot be measured: an arm never
+    touched (listed in ``arms_never_touched``: the regulation failed) or the run ended within
+    1 s of a contact."""
+    from wbc_jax.control import fsm as FSM
+
+    active = {"l": np.isin(fsm, [FSM.S4, FSM.S5]), "r": np.isin(fsm, [FSM.S3, FSM.S5])}
+    rel_err, mean_f, t_contact, never = [], {}, {}, []
+    for k, side in enumerate(("l", "r")):
+        on = np.nonzero(active[side])[0]
+        if len(on) == 0:
+            never.append(side)
+            continue
+        t_contact[side] = float(t[on[0]])
+        win = t >= t[on[0]] + 1.0
+        if not win.any():
+            continue
+        rel_err.append(float(np.max(np.abs(fn_arm[win, k] - f_d)) / f_d))
+        mean_f[side] = float(np.mean(fn_arm[win, k]))
+    worst = float(max(rel_err)) if len(rel_err) == 2 else None
+    return worst, mean_f, t_contact, never
+
+
 def run(args):
     jax.config.update("jax_enable_x64", True)
     from experiments.closed_loop import compile_and_run
-    from wbc_jax.control import fsm as FSM
 
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
               ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque, controller=args.controller,
@@ -156,21 +182,7 @@ def run(args):
     visited = fsm_visited(fsm)
     A = logs["arm_wrench_world"]  # (T, 2, 6)
     fn_arm = A[..., 2]
-    active = {"l": np.isin(fsm, [FSM.S4, FSM.S5]), "r": np.isin(fsm, [FSM.S3, FSM.S5])}
-    rel_err, mean_f, t_contact = [], {}, {}
-    for k, side in enumerate(("l", "r")):
-        on = np.nonzero(active[side])[0]
-        if len(on) == 0:  # never touched: the regulation failed
-            rel_err.append(float("inf"))
-            continue
-        t_contact[side] = float(t[on[0]])
-        win = t >= t[on[0]] + 1.0
-        if win.any():
-            rel_err.append(float(np.max(np.abs(fn_arm[win, k] - args.arm_force)) / args.arm_force))
-            mean_f[side] = float(np.mean(fn_arm[win, k]))
-        else:  # the run ended within 1 s of the contact: no regulated window to measure
-            rel_err.append(None)
-    worst = (float("inf") if float("inf") in rel_err else None if None in rel_err else float(max(rel_err)))
+    worst, mean_f, t_contact, never = arm_force_metrics(t, fsm, fn_arm, args.arm_force)
     cop, fn_, viol = foot_cops(logs)
     margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
     first = min(t_contact.values()) if t_contact else t[-1]
@@ -180,7 +192,7 @@ def run(args):
     err = logs["com"] - logs["com_des"]
     metrics = dict(
         fsm_states_visited=visited, contact_times_s=t_contact, arm_force_rel_error=worst,
-        arm_force_N=mean_f, arm_force_desired_N=args.arm_force, feet_cop_shift_m=shift,
+        arms_never_touched=never, arm_force_N=mean_f, arm_force_desired_N=args.arm_force, feet_cop_shift_m=shift,
         com_rms_error_m=np.sqrt(np.mean(err ** 2, axis=0)).tolist(), min_cop_margin_m=float(margins.min()),
         max_friction_cone_violation=float(max(0.0, viol.max())), fell=bool(logs["base_height"].min() <
                                                                             logs["base_height"][0] - 0.1),
@@ -251,6 +263,7 @@ def check_arguments(args):
         raise ValueError(f"--posture-ramp START LENGTH needs START >= 0 and LENGTH > 0, got {[start, length]}")
     if not (math.isfinite(args.start_elbow_delta) and abs(args.start_elbow_delta) < 1.0):
         raise ValueError(f"--start-elbow-delta must be a finite angle below 1 rad in size, got {args.start_elbow_delta}")
+
 
 
 def main(argv=None):

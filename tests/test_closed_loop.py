@@ -58,3 +58,28 @@ def test_rollout_traces_forward_and_controller_once(monkeypatch):
                                                 sole_centres=e["centres"]), jax.random.PRNGKey(0))
     assert calls == {"forward": 1, "control": 2}
     assert out["t"].shape == (cfg.n_control,) == (3,) and out["qpos"].shape == (3, e["plant"].mjx_model.nq)
+
+
+def test_arm_force_metrics_of_the_four_contact_run():
+    """The regulation error from 1 s after each arm's contact, both arms' worst; not measurable
+    (None) when an arm never touched, which is then named, or when no 1 s window follows."""
+    from experiments.four_contacts import arm_force_metrics
+    from wbc_jax.control import fsm as FSM
+
+    t = np.arange(400) * 0.01
+    fsm = np.full(400, FSM.S2)
+    fsm[100:150] = FSM.S3  # right arm first (S3: the right arm's task), both from 1.5 s
+    fsm[150:] = FSM.S5
+    fn = np.zeros((400, 2))
+    fn[100:, 1], fn[150:, 0] = 2.5, 1.8
+    fn[390, 0] = 1.4  # the left arm's worst: |1.4 - 2| / 2 = 0.3, inside its window (from 2.5 s)
+    fn[120, 1] = 0.0  # the right arm's dip before its window (from 2.0 s) is not counted
+    worst, mean_f, t_contact, never = arm_force_metrics(t, fsm, fn, 2.0)
+    assert worst == pytest.approx(0.3) and never == []
+    assert t_contact == pytest.approx(dict(r=1.0, l=1.5))
+    assert mean_f["r"] == pytest.approx(2.5) and mean_f["l"] == pytest.approx((149 * 1.8 + 1.4) / 150)
+    fsm_r = np.where(fsm == FSM.S5, FSM.S3, fsm)  # the left arm never touched
+    worst, mean_f, t_contact, never = arm_force_metrics(t, fsm_r, fn, 2.0)
+    assert worst is None and never == ["l"] and set(t_contact) == {"r"} and set(mean_f) == {"r"}
+    worst, _, t_contact, never = arm_force_metrics(t[:200], fsm[:200], fn[:200], 2.0)  # ends at 1.99 s
+    assert worst is None and never == [] and set(t_contact) == {"l", "r"}
