@@ -25,6 +25,8 @@ def test_report_writes_non_finite_numbers_as_null_and_numpy_values_as_plain_ones
     assert got == dict(t=None, rows=[dict(run_s=None, n=3), dict(run_s=None)], err=0.25, arr=[1.0, None],
                        ok=True, name="x", nested=[1, 2])
     assert doc["t"] != doc["t"]  # the caller's document is left as it was (NaN stays NaN)
+    (tmp_path / "plain.txt").write_text("")  # the file has the mode a plain write would give it
+    assert path.stat().st_mode == (tmp_path / "plain.txt").stat().st_mode
 
 
 def test_a_write_that_fails_midway_leaves_the_previous_file_whole_and_no_temporary_behind(tmp_path, monkeypatch):
