@@ -49,11 +49,12 @@ def _median_time(fn, args, repeats):
     return float(np.median(ts))
 
 
-def tsid_problems(robot, feet, dtype):
+def tsid_problems(robot, feet, dtype, weights=None):
     """``(states, problem, build)`` of the benchmark's problems (module doc) for ``robot`` (of
     ``dtype``): ``states(B, seed)`` a batch of random states, ``problem(state)`` the model
     quantities and keyword arguments of :func:`wbc_jax.control.qp_tsid.build_qp_tsid`,
-    ``build(state)`` the :class:`~wbc_jax.control.qp_tsid.QPTSIDProblem`."""
+    ``build(state)`` the :class:`~wbc_jax.control.qp_tsid.QPTSIDProblem`. ``weights``: a dict
+    of :class:`~wbc_jax.control.qp_tsid.QPTSIDWeights` fields that differ from the defaults."""
     import jax.numpy as jnp
 
     import wbc_jax
@@ -97,6 +98,8 @@ def tsid_problems(robot, feet, dtype):
                   f_grav=f_grav, hdot_star=hdot, qdd_star=-30.0 * (state.joint_positions - jnp.asarray(q_home, dtype)),
                   tau_max=tau_max, mu=jnp.asarray(0.5, dtype), f_min=jnp.asarray(1.0, dtype),
                   cop_margin=jnp.asarray(0.005, dtype))
+        if weights:
+            kw["weights"] = QT.QPTSIDWeights.create(dtype, **weights)
         return qq["M"], qq["h"], Jc, Jdn, kw
 
     def build(state):

@@ -42,10 +42,14 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=None, help="default: the batch size (as in experiments.qp_benchmark)")
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--chunk", type=int, default=16, help="problems per vmapped chunk")
+    ap.add_argument("--force-reg", type=float, default=None,
+                    help="the force regularization weight w_f (default: QPTSIDWeights' 1e-4)")
     ap.add_argument("--out", default="results/qp_float32_accuracy.json")
     args = ap.parse_args(argv)
     if args.batch < 1 or args.chunk < 1:
         ap.error(f"--batch and --chunk must be positive, got {args.batch} and {args.chunk}")
+    if args.force_reg is not None and not (np.isfinite(args.force_reg) and args.force_reg > 0):
+        ap.error(f"--force-reg must be positive and finite, got {args.force_reg}")
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
@@ -67,7 +71,8 @@ def main(argv=None):
     solve_all = jax.jit(lambda p: jax.lax.map(solve, p, batch_size=chunk))
 
     def problems(dtype):
-        states, _, build = tsid_problems(robot64.astype(dtype), tuple(args.feet), dtype)
+        weights = None if args.force_reg is None else dict(force_reg=args.force_reg)
+        states, _, build = tsid_problems(robot64.astype(dtype), tuple(args.feet), dtype, weights)
         return jax.jit(lambda s: jax.lax.map(build, s, batch_size=chunk))(states(args.batch, seed=seed))
 
     p64 = problems(jnp.float64)
@@ -87,9 +92,10 @@ def main(argv=None):
     def cost(x):
         return 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", g, x)
 
-    out = dict(robot=robot64.name, batch=args.batch, seed=seed, iters=args.iters, device=jax.devices()[0].device_kind,
-               platform=jax.devices()[0].platform, jax=jax.__version__, runs={})
-    print(f"robot {robot64.name}, {args.batch} problems (seed {seed}), {args.iters} iterations; "
+    force_reg = float(QT.QPTSIDWeights().force_reg if args.force_reg is None else args.force_reg)
+    out = dict(robot=robot64.name, batch=args.batch, seed=seed, iters=args.iters, force_reg=force_reg,
+               device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform, jax=jax.__version__, runs={})
+    print(f"robot {robot64.name}, {args.batch} problems (seed {seed}), {args.iters} iterations, w_f {force_reg:g}; "
           f"device {out['device']}; jax {jax.__version__}")
     for name, (tau, x, status) in runs.items():
         tau, x, status = np.asarray(tau, np.float64), np.asarray(x, np.float64), np.asarray(status)

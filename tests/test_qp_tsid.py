@@ -229,3 +229,17 @@ def test_closed_loop_qp_carry_and_sole_rectangles(setup):
         np.testing.assert_allclose(rect[k] + centres[k][[0, 0, 1, 1]],
                                    [v[:, 0].min(), v[:, 0].max(), v[:, 1].min(), v[:, 1].max()], atol=1e-12)
         assert rect[k, 0] < 0 < rect[k, 1] and rect[k, 2] < 0 < rect[k, 3]
+
+
+@pytest.mark.parametrize("module, argv, culprit", [
+    ("experiments.qp_float32_accuracy", ["--force-reg", "0"], "--force-reg"),
+    ("experiments.qp_float32_accuracy", ["--force-reg", "nan"], "--force-reg"),
+    ("experiments.qp_force_reg", ["--values", "1e-3", "-1e-3"], "--values"),
+    ("experiments.qp_force_reg", ["--duration", "0.5"], "--duration"),
+])
+def test_force_weight_studies_refuse_bad_values_before_computing(module, argv, culprit, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(module).main(argv + ["--out", "/nonexistent/never-written"])
+    assert e.value.code == 2 and culprit in capsys.readouterr().err

@@ -103,7 +103,11 @@ class QPTSIDWeights:
     momentum: Any = 1.0  # w_h, per (N)^2 and (N m)^2
     arm_force: Any = 1.0  # w_arm
     posture: Any = 1e-2  # w_q, per (rad/s^2)^2
-    force_reg: Any = 1e-4  # w_f, times the contact weights W_k
+    # w_f, times the contact weights W_k. With both feet down it alone fixes the internal force
+    # between them: float32 torques differ from float64 ones by 12.5 % (median) at 1e-4 and by
+    # 1.3 % at 1e-3, but 1e-3 pulls load onto regulated arms (about w_f f_foot / w_arm: 10 % of
+    # the 2 N arm force) and lowers the CoM (README, QP section, experiments.qp_force_reg).
+    force_reg: Any = 1e-4
     nudot_reg: Any = 1e-6  # w_nu
 
     @staticmethod
