@@ -265,7 +265,6 @@ def check_arguments(args):
         raise ValueError(f"--start-elbow-delta must be a finite angle below 1 rad in size, got {args.start_elbow_delta}")
 
 
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="results/four_contacts")
