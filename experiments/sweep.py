@@ -378,16 +378,13 @@ def design_hash(d: dict) -> str:
 
 
 def _atomic_write_bytes(path: Path, data: bytes):
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from wbc_jax._jsonfile import write_bytes_atomic  # here: this module keeps jax unimported until the devices are set
+
+    write_bytes_atomic(path, data)
 
 
 def _atomic_json(path: Path, obj):
-    from wbc_jax._jsonfile import write_report  # here: this module keeps jax unimported until the devices are set
+    from wbc_jax._jsonfile import write_report
 
     write_report(path, obj, indent=1)
 

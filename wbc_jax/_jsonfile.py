@@ -1,8 +1,8 @@
 """Human-readable JSON files written atomically and read with errors that name the file.
 
-Two writers share one atomic path (a temporary file in the target folder, flushed to disk, then
-renamed over the target), so a reader, or a benchmark killed by a time limit in the middle of a
-write, never leaves a half-written file:
+Every writer goes through :func:`write_bytes_atomic` (a temporary file in the target folder,
+flushed to disk, then renamed over the target), so a reader, or a benchmark killed by a time
+limit in the middle of a write, never leaves a half-written file:
 
 * :func:`write_json_atomic` for files the toolkit reads back (parameter files): NaN and
   infinities are refused, since a parameter file holding them is a defect;
@@ -21,7 +21,10 @@ import tempfile
 from pathlib import Path
 
 
-def _write_text_atomic(path, text: str) -> Path:
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, flushed to disk
+    and renamed over ``path``: a reader sees the old file or the new one, never a part. The file
+    gets the mode a plain ``open()`` would give it. Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
@@ -29,8 +32,8 @@ def _write_text_atomic(path, text: str) -> Path:
         umask = os.umask(0)  # mkstemp makes the file private: give it the mode open() would
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -39,6 +42,10 @@ def _write_text_atomic(path, text: str) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def _write_text_atomic(path, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode())
 
 
 def _plain(obj):
