@@ -213,6 +213,19 @@ def contact_quality(logs, polys, centres, mu):
     return out
 
 
+def run_metrics(logs, polys):
+    """``(metrics, cop)`` over a whole run (NumPy logs, time first; ``polys`` the sole polygons):
+    ``min_cop_margin_m`` (both feet), ``max_friction_cone_violation``, ``min_normal_force_N``,
+    ``fell`` (the base 0.1 m below its start) and ``tsid_ok_fraction``; ``cop`` (T, 2, 2) of
+    :func:`foot_cops`."""
+    cop, fn_, viol = foot_cops(logs)
+    margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
+    return dict(min_cop_margin_m=float(margins.min()), max_friction_cone_violation=float(max(0.0, viol.max())),
+                min_normal_force_N=float(fn_.min()),
+                fell=bool(logs["base_height"].min() < logs["base_height"][0] - 0.1),
+                tsid_ok_fraction=float(np.mean(logs["tsid_ok"]))), cop
+
+
 def evaluate(logs, cfg, polys, joint_names):
     """Metrics of one robot's logs (NumPy arrays, time first): the experiment's keys of the
     module doc that come from the logs."""
@@ -221,13 +234,9 @@ def evaluate(logs, cfg, polys, joint_names):
     window = evaluation_window(t, cfg)
     err = logs["com"] - logs["com_des"]
     com_rms = np.sqrt(np.mean(err[window] ** 2, axis=0))
-    cop, fn_, viol = foot_cops(logs)
-    margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
-    fell = bool(logs["base_height"].min() < logs["base_height"][0] - 0.1)
-    out = dict(com_rms_error_m=com_rms.tolist(), min_cop_margin_m=float(margins.min()),
-               max_friction_cone_violation=float(max(0.0, viol.max())), min_normal_force_N=float(fn_.min()),
-               fell=fell, evaluation_window_s=[float(cfg.settle), float(min(t[-1], cfg.settle + 3 * period))],
-               tsid_ok_fraction=float(np.mean(logs["tsid_ok"])))
+    whole, cop = run_metrics(logs, polys)
+    out = dict(com_rms_error_m=com_rms.tolist(), **whole,
+               evaluation_window_s=[float(cfg.settle), float(min(t[-1], cfg.settle + 3 * period))])
     out.update(torque_metrics(logs, window, joint_names))
     if "voltage" in logs:
         out.update(estimate_ok_fraction=float(np.mean(logs["estimate_ok"])),

@@ -43,8 +43,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.double_support import (add_actuation_arguments, add_render_arguments, contact_quality, foot_cops,
-                                        parse_args_checked, plot_feet_cop, polygon_margin, save_and_render,
+from experiments.double_support import (add_actuation_arguments, add_render_arguments, contact_quality,
+                                        parse_args_checked, plot_feet_cop, run_metrics, save_and_render,
                                         set_friction, sole_polygons, torque_metrics)
 from wbc_jax._jsonfile import write_report
 
@@ -183,8 +183,7 @@ def run(args):
     A = logs["arm_wrench_world"]  # (T, 2, 6)
     fn_arm = A[..., 2]
     worst, mean_f, t_contact, never = arm_force_metrics(t, fsm, fn_arm, args.arm_force)
-    cop, fn_, viol = foot_cops(logs)
-    margins = np.stack([polygon_margin(polys[k], cop[:, k]) for k in range(2)], -1)
+    whole, cop = run_metrics(logs, polys)
     first = min(t_contact.values()) if t_contact else t[-1]
     before = (t >= first - 0.5) & (t < first)
     after = t >= t[-1] - 0.5
@@ -193,9 +192,8 @@ def run(args):
     metrics = dict(
         fsm_states_visited=visited, contact_times_s=t_contact, arm_force_rel_error=worst,
         arms_never_touched=never, arm_force_N=mean_f, arm_force_desired_N=args.arm_force, feet_cop_shift_m=shift,
-        com_rms_error_m=np.sqrt(np.mean(err ** 2, axis=0)).tolist(), min_cop_margin_m=float(margins.min()),
-        max_friction_cone_violation=float(max(0.0, viol.max())), fell=bool(logs["base_height"].min() <
-                                                                            logs["base_height"][0] - 0.1),
+        com_rms_error_m=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),
+        **{k: whole[k] for k in ("min_cop_margin_m", "max_friction_cone_violation", "fell")},
         control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, duration_s=cfg.duration,
         compile_s=t_compile, run_s=t_run, sim_seconds_per_wall_second=batch * cfg.duration / t_run, batch=batch,
         tsid_ok_fraction=float(np.mean(logs["tsid_ok"])), mass_error=args.mass_error, ft_noise=args.ft_noise,

@@ -9,7 +9,7 @@ along that direction than a float64 one, and its torques differ
 (:mod:`experiments.qp_float32_accuracy`, ``--force-reg``); a large ``w_f`` also pulls the
 total contact wrench away from the momentum task's and the CoPs toward the sole centres. This
 runs the QP controller, one rollout per value of ``w_f`` in one ``vmap`` (the weights are
-traced), in two cases of :mod:`experiments.double_support`:
+traced), in three cases:
 
 * ``paper``: the paper's CoM sinusoid (A = 0.02 m, 0.15 Hz, world y), friction 1;
 * ``low_friction``: the case of :mod:`experiments.qp_vs_analytic` (A = 0.06 m, friction 0.3),
@@ -20,8 +20,8 @@ traced), in two cases of :mod:`experiments.double_support`:
 For each case and value: CoM RMS and mean error after the 1 s settling (mm, x/y/z), the
 smallest plant and commanded CoP margins, the largest friction-cone ratios, the QP's solved
 fraction, ``fell``; for ``four_contacts`` also ``arm_force_rel_error``, ``arms_never_touched``,
-the mean plant and commanded arm normal forces over the regulated window. Writes ``DIR/qp_force_reg_{precision}.json`` and the torque logs
-``DIR/tau_{precision}_{case}.npz``; once both precisions are in ``DIR``, the float32 run also
+the mean plant and commanded arm normal forces over the regulated window. Writes
+``DIR/qp_force_reg_{precision}.json`` and the torque logs ``DIR/tau_{precision}_{case}.npz``; once both precisions are in ``DIR``, the float32 run also
 reports how far its torques are from the float64 ones along the rollout
 (``max_i |tau_32 - tau_64| / max_i |tau_64|`` per control step: median, 90th percentile,
 max), which includes the plants' own float32 drift.
@@ -49,7 +49,7 @@ def run_case(case, values, duration, dtype):
     import jax.numpy as jnp
 
     from experiments.closed_loop import compile_and_run, rollout
-    from experiments.double_support import contact_quality, foot_cops, polygon_margin, setup
+    from experiments.double_support import contact_quality, run_metrics, setup
     from wbc_jax.control import qp_tsid as QT
 
     c = CASES[case]
@@ -78,17 +78,15 @@ def run_case(case, values, duration, dtype):
     for i, w_f in enumerate(values):
         L = jax.tree_util.tree_map(lambda x: x[i], logs)
         cq = contact_quality(L, e["polygons"], e["centres"], mu)
-        cop, _, _ = foot_cops(L)
-        margin = min(float(np.min(polygon_margin(e["polygons"][k], cop[:, k]))) for k in range(2))
+        whole, _ = run_metrics(L, e["polygons"])
         after = L["t"] >= 1.0
         err = (L["com"][after] - L["com_des"][after]) * 1e3
         rows[f"{w_f:g}"] = dict(
             com_rms_after_settle_mm=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),
-            com_mean_error_after_settle_mm=err.mean(0).tolist(), min_cop_margin_m=margin,
+            com_mean_error_after_settle_mm=err.mean(0).tolist(),
+            **{k: whole[k] for k in ("min_cop_margin_m", "tsid_ok_fraction", "fell")},
             **{k: cq[k] for k in ("min_commanded_cop_margin_m", "max_friction_cone_ratio",
-                                  "max_commanded_friction_cone_ratio")},
-            tsid_ok_fraction=float(np.mean(L["tsid_ok"])),
-            fell=bool(L["base_height"].min() < L["base_height"][0] - 0.1))
+                                  "max_commanded_friction_cone_ratio")})
         if case == "four_contacts":
             f_d = float(p.arm_force)
             worst, mean_f, t_contact, never = FC.arm_force_metrics(L["t"], L["fsm"], L["arm_wrench_world"][..., 2], f_d)
