@@ -7,8 +7,11 @@
                                         [--start-elbow-delta D] [--posture-ramp START LENGTH]
 
 The CoM reference is held at its initial position; the posture reference ramps (from
-0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.25 rad, which
-lowers the arms onto the table in front of the robot (the hands touch first);
+0.5 s, over 2 s) from the home posture to one with both elbows extended by 0.28 rad, which
+lowers the arms onto the table in front of the robot (the hands touch first, at about 1.95 s).
+That posture lies past the table surface, so the contact, not the posture task, stops the
+hands: a target just at the surface is missed by a controller whose posture is a millimetre
+off (float32 rounding);
 ``--posture-ramp`` moves the ramp and ``--start-elbow-delta`` starts with the elbows already
 lowered (``--duration 1.8 --start-elbow-delta -0.04 --posture-ramp 0.2 0.5`` reaches S5). The skin
 (MuJoCo touch sensors on the forearms and hands) drives the FSM S2 -> S3/S4 -> S5; in S3-S5 the arm contacts join the force
@@ -48,7 +51,7 @@ from experiments.double_support import (add_actuation_arguments, add_render_argu
                                         set_friction, sole_polygons, torque_metrics)
 from wbc_jax._jsonfile import write_report
 
-ELBOW_DELTA = -0.25
+ELBOW_DELTA = -0.28  # posture target of both elbows (rad, from home): 0.03 rad past the table surface
 POSTURE_RAMP = (0.5, 2.0)  # start and length (s) of the posture reference's ramp
 
 
