@@ -1,7 +1,8 @@
 """How far the QP controller's float32 torques are from its float64 ones, and why.
 
     python -m experiments.qp_float32_accuracy [--robot NAME_OR_MJCF] [--batch 64] [--seed 64]
-                                              [--chunk 16] [--out results/qp_float32_accuracy.json]
+                                              [--chunk 16] [--force-reg W] [--internal-force-reg W]
+                                              [--out results/qp_float32_accuracy.json]
 
 The problems are those of :mod:`experiments.qp_benchmark` (the two-foot QP-TSID at random
 states near the home posture; its batch-``B`` problems use seed ``B``). Each is solved
@@ -20,7 +21,8 @@ its own largest entry); and, for ``rounded``, the float64 cost of its solution a
 optimum, its largest inequality violation (rows normalized) and equality residual, with the
 smallest eigenvalue of the cost Hessian. A tiny cost excess beside a large torque error means
 the QP is nearly indifferent along a direction that moves the torques: with both feet in
-contact, the internal force between them, regularized only by the small force weight.
+contact, the internal force between them, regularized only by the small force weight
+(``--force-reg``, ``w_f``) unless ``--internal-force-reg`` (``w_i``) weights it alone.
 Printed, and the JSON at ``--out`` (device, jax version, every number).
 """
 
@@ -44,12 +46,17 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=16, help="problems per vmapped chunk")
     ap.add_argument("--force-reg", type=float, default=None,
                     help="the force regularization weight w_f (default: QPTSIDWeights' 1e-4)")
+    ap.add_argument("--internal-force-reg", type=float, default=None,
+                    help="the weight w_i of the feet's internal wrench (default: QPTSIDWeights' 0)")
     ap.add_argument("--out", default="results/qp_float32_accuracy.json")
     args = ap.parse_args(argv)
     if args.batch < 1 or args.chunk < 1:
         ap.error(f"--batch and --chunk must be positive, got {args.batch} and {args.chunk}")
     if args.force_reg is not None and not (np.isfinite(args.force_reg) and args.force_reg > 0):
         ap.error(f"--force-reg must be positive and finite, got {args.force_reg}")
+    if args.internal_force_reg is not None and not (np.isfinite(args.internal_force_reg)
+                                                    and args.internal_force_reg >= 0):
+        ap.error(f"--internal-force-reg must be finite and >= 0, got {args.internal_force_reg}")
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
@@ -71,7 +78,8 @@ def main(argv=None):
     solve_all = jax.jit(lambda p: jax.lax.map(solve, p, batch_size=chunk))
 
     def problems(dtype):
-        weights = None if args.force_reg is None else dict(force_reg=args.force_reg)
+        weights = {k: v for k, v in (("force_reg", args.force_reg), ("internal_force_reg", args.internal_force_reg))
+                   if v is not None} or None
         states, _, build = tsid_problems(robot64.astype(dtype), tuple(args.feet), dtype, weights)
         return jax.jit(lambda s: jax.lax.map(build, s, batch_size=chunk))(states(args.batch, seed=seed))
 
@@ -93,9 +101,11 @@ def main(argv=None):
         return 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", g, x)
 
     force_reg = float(QT.QPTSIDWeights().force_reg if args.force_reg is None else args.force_reg)
+    w_i = float(QT.QPTSIDWeights().internal_force_reg if args.internal_force_reg is None else args.internal_force_reg)
     out = dict(robot=robot64.name, batch=args.batch, seed=seed, iters=args.iters, force_reg=force_reg,
+               internal_force_reg=w_i,
                device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform, jax=jax.__version__, runs={})
-    print(f"robot {robot64.name}, {args.batch} problems (seed {seed}), {args.iters} iterations, w_f {force_reg:g}; "
+    print(f"robot {robot64.name}, {args.batch} problems (seed {seed}), {args.iters} iterations, w_f {force_reg:g}, w_i {w_i:g}; "
           f"device {out['device']}; jax {jax.__version__}")
     for name, (tau, x, status) in runs.items():
         tau, x, status = np.asarray(tau, np.float64), np.asarray(x, np.float64), np.asarray(status)

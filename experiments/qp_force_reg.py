@@ -2,6 +2,7 @@
 
     python -m experiments.qp_force_reg --out DIR [--precision float64|float32]
                                        [--values 1e-4 1e-3 1e-2] [--duration 4.0]
+                                       [--weight force_reg|internal_force_reg]
 
 With both feet down, the QP-TSID's cost hardly depends on the internal force between the
 feet: only ``w_f ||f||_W^2`` fixes it. With a small ``w_f`` a float32 solve lands elsewhere
@@ -17,11 +18,17 @@ traced), in three cases:
 * ``four_contacts``: :mod:`experiments.four_contacts` (8 s, f_d = 2 N): the feet's force
   regularization pulls load onto the regulated arms, by about ``w_f f_foot / w_arm``.
 
+``--weight internal_force_reg`` varies ``w_i`` instead (``w_f`` at its default): the weight
+of the feet's internal wrench alone (:class:`wbc_jax.control.qp_tsid.QPTSIDWeights`), which
+pins the split between the feet without moving the total wrench or the arm forces.
+
 For each case and value: CoM RMS and mean error after the 1 s settling (mm, x/y/z), the
 smallest plant and commanded CoP margins, the largest friction-cone ratios, the QP's solved
 fraction, ``fell``; for ``four_contacts`` also ``arm_force_rel_error``, ``arms_never_touched``,
 the mean plant and commanded arm normal forces over the regulated window. Writes
-``DIR/qp_force_reg_{precision}.json`` and the torque logs ``DIR/tau_{precision}_{case}.npz``; once both precisions are in ``DIR``, the float32 run also
+``DIR/qp_{weight}_{precision}.json`` (``weight``: ``force_reg`` or ``internal_force_reg``) and the
+torque logs ``DIR/tau_{precision}_{case}.npz`` (``tau_internal_force_reg_{precision}_{case}.npz``
+for ``w_i``); once both precisions are in ``DIR``, the float32 run also
 reports how far its torques are from the float64 ones along the rollout
 (``max_i |tau_32 - tau_64| / max_i |tau_64|`` per control step: median, 90th percentile,
 max), which includes the plants' own float32 drift.
@@ -44,7 +51,7 @@ CASES = {"paper": dict(amplitude=0.02, friction=None, duration=None),
          "four_contacts": dict(amplitude=0.0, friction=None, duration=8.0)}
 
 
-def run_case(case, values, duration, dtype):
+def run_case(case, values, duration, dtype, weight="force_reg"):
     """``(metrics per value, tau (len(values), T, n))`` of one case."""
     import jax.numpy as jnp
 
@@ -65,7 +72,7 @@ def run_case(case, values, duration, dtype):
     p = e["params"]
 
     def one(w_f):
-        pw = dataclasses.replace(p, qp_weights=QT.QPTSIDWeights.create(p.q_des.dtype, force_reg=w_f))
+        pw = dataclasses.replace(p, qp_weights=QT.QPTSIDWeights.create(p.q_des.dtype, **{weight: w_f}))
         if case == "four_contacts":
             return FC.simulate(dict(e, params=pw), jax.random.PRNGKey(0))
         return rollout(e["robot"], e["plant"], pw, e["cfg"], e["qpos0"], jax.random.PRNGKey(0),
@@ -104,9 +111,13 @@ def main(argv=None):
     ap.add_argument("--precision", choices=("float64", "float32"), default="float64")
     ap.add_argument("--values", type=float, nargs="+", default=[1e-4, 1e-3, 1e-2])
     ap.add_argument("--duration", type=float, default=4.0, help="simulated s of the paper case")
+    ap.add_argument("--weight", choices=("force_reg", "internal_force_reg"), default="force_reg",
+                    help="the weight the values set: w_f (default) or w_i")
     args = ap.parse_args(argv)
-    if not all(np.isfinite(v) and v > 0 for v in args.values):
+    if args.weight == "force_reg" and not all(np.isfinite(v) and v > 0 for v in args.values):
         ap.error(f"--values must be positive and finite, got {args.values}")
+    if not all(np.isfinite(v) and v >= 0 for v in args.values):
+        ap.error(f"--values must be finite and >= 0, got {args.values}")
     if not (np.isfinite(args.duration) and args.duration > 1.0):
         ap.error(f"--duration must exceed the 1 s settling, got {args.duration}")
     jax.config.update("jax_enable_x64", args.precision == "float64")
@@ -116,12 +127,13 @@ def main(argv=None):
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    doc = dict(precision=args.precision, values=args.values, device=jax.devices()[0].device_kind,
+    tag = "" if args.weight == "force_reg" else "internal_force_reg_"  # (the w_f files keep their names)
+    doc = dict(precision=args.precision, weight=args.weight, values=args.values, device=jax.devices()[0].device_kind,
                jax=jax.__version__, cases={})
     for case in CASES:
-        doc["cases"][case], tau = run_case(case, args.values, args.duration, dtype)
-        np.savez_compressed(out_dir / f"tau_{args.precision}_{case}.npz", tau=tau, values=np.asarray(args.values))
-        other = out_dir / f"tau_{'float64' if args.precision == 'float32' else 'float32'}_{case}.npz"
+        doc["cases"][case], tau = run_case(case, args.values, args.duration, dtype, args.weight)
+        np.savez_compressed(out_dir / f"tau_{tag}{args.precision}_{case}.npz", tau=tau, values=np.asarray(args.values))
+        other = out_dir / f"tau_{tag}{'float64' if args.precision == 'float32' else 'float32'}_{case}.npz"
         if other.is_file():
             with np.load(other) as z:
                 if z["tau"].shape == tau.shape and np.allclose(z["values"], args.values):
@@ -132,7 +144,7 @@ def main(argv=None):
                             median=float(np.median(r[i])), p90=float(np.percentile(r[i], 90)), max=float(r[i].max()))
         for v, row in doc["cases"][case]["rows"].items():
             cmp = row.get("tau_float32_vs_float64")
-            print(f"{case:>12} w_f {v:>6}: CoM RMS (mm) " + " ".join(f"{x:.3f}" for x in row["com_rms_after_settle_mm"])
+            print(f"{case:>12} {'w_f' if args.weight == 'force_reg' else 'w_i'} {v:>6}: CoM RMS (mm) " + " ".join(f"{x:.3f}" for x in row["com_rms_after_settle_mm"])
                   + f", mean z {row['com_mean_error_after_settle_mm'][2]:+.3f}; CoP margin plant "
                   f"{row['min_cop_margin_m'] * 1e3:.2f} mm, commanded {row['min_commanded_cop_margin_m'] * 1e3:.2f} mm; "
                   f"cone ratio {row['max_friction_cone_ratio']:.3f}; solved {row['tsid_ok_fraction']:.3f}"
@@ -140,7 +152,7 @@ def main(argv=None):
                      else f"; arms never touched: {row['arms_never_touched']}" if row.get("arms_never_touched") else "")
                   + (f"; tau 32 vs 64 median {cmp['median']:.2%} max {cmp['max']:.2%}" if cmp else ""), flush=True)
     doc["wall_s"] = time.perf_counter() - t0
-    path = write_report(out_dir / f"qp_force_reg_{args.precision}.json", doc)
+    path = write_report(out_dir / f"qp_{args.weight}_{args.precision}.json", doc)
     print(f"wrote {path}")
     return doc
 

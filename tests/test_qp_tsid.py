@@ -43,7 +43,7 @@ def make_setup(robot):
     mass = float(total_mass(robot))
     f_grav = jnp.asarray([0, 0, -9.81 * mass, 0, 0, 0.0])
 
-    def build(state, hdot, qdd, mu, f_min, active, jdn_shift, copy_contact, cop_margin):
+    def build(state, hdot, qdd, mu, f_min, active, jdn_shift, copy_contact, cop_margin, weights=None):
         q = controller_quantities(robot, state, FEET)
         Jc = jnp.concatenate([q["J"][f] for f in FEET])
         Jdn = jnp.concatenate([q["Jdot_nu"][f] for f in FEET])
@@ -54,7 +54,8 @@ def make_setup(robot):
         rots = jnp.stack([q["pose"][f][1] for f in FEET])
         return QT.build_qp_tsid(q["M"], q["h"], Jc, Jdn, active, n, kinds=(QT.SURFACE, QT.SURFACE), points=points,
                                 rotations=rots, rectangles=rect, com=q["com"], f_grav=f_grav, hdot_star=hdot,
-                                qdd_star=qdd, tau_max=tau_max, mu=mu, f_min=f_min, cop_margin=cop_margin), rots
+                                qdd_star=qdd, tau_max=tau_max, mu=mu, f_min=f_min, cop_margin=cop_margin,
+                                weights=weights), rots
 
     build_batch = jax.jit(jax.vmap(build))
     rng = np.random.default_rng(42)
@@ -119,6 +120,62 @@ def test_inactive_contact_has_zero_wrench(setup):
     for k in (0, 1):
         x_ref = reference(*_np(prob, k))
         assert np.max(np.abs(x[k] - x_ref)) <= 1e-6 * (1 + np.max(np.abs(x_ref)))
+
+
+def _internal_wrench_basis(points, com):
+    """Orthonormal basis (12, 6) of the two feet's internal wrenches (world axes, torque about
+    each point): zero total force and zero total moment about the CoM, from the physics."""
+    rows = []
+    for k in range(2):
+        r = points[k] - com
+        S = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+        rows.append(np.block([[np.eye(3), np.zeros((3, 3))], [S, np.eye(3)]]))
+    C = np.concatenate(rows, 1)  # total wrench at the CoM
+    _, s, vt = np.linalg.svd(C)
+    assert s.min() > 1e-3
+    return vt[6:].T
+
+
+def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
+    """``internal_force_reg`` adds ``w_i ||N f||_W^2`` (unit contact weights: ``W = I``) with
+    ``N`` the projector onto the wrenches of zero total force and moment: its Hessian term is
+    ``w_i Q Q^T`` for an independently computed basis ``Q``, one foot down adds nothing, and
+    the solved QP's internal wrench shrinks as ``w_i`` grows."""
+    robot = setup["robot"]
+    inp = setup["inputs"]
+    dtype = inp["hdot"].dtype
+    build = jax.jit(jax.vmap(setup["build"], in_axes=(0,) * 9 + (None,)))
+    args = [inp[k] for k in ("state", "hdot", "qdd", "mu", "f_min", "active", "jdn_shift", "copy_contact",
+                             "cop_margin")]
+    base = build(*args, QT.QPTSIDWeights.create(dtype))[0]
+    w_i = 0.5
+    withi = build(*args, QT.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0]
+    q = jax.vmap(lambda s: controller_quantities(robot, s, FEET))(inp["state"])
+    P = np.asarray(withi.H - base.H)
+    assert np.max(np.abs(P[:, :38])) == 0 and np.max(np.abs(P[:, :, :38])) == 0
+    for k in range(N_STATES):
+        pts = np.stack([np.asarray(q["pose"][f][0][k]) for f in FEET])
+        Q = _internal_wrench_basis(pts, np.asarray(q["com"][k]))
+        np.testing.assert_allclose(P[k, 38:, 38:], w_i * Q @ Q.T, atol=1e-9)
+    one = [a if i != 5 else jnp.asarray(np.tile([True, False], (N_STATES, 1))) for i, a in enumerate(args)]
+    d1 = build(*one, QT.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0].H - build(
+        *one, QT.QPTSIDWeights.create(dtype))[0].H
+    assert np.max(np.abs(np.asarray(d1))) <= 1e-9
+
+    internal = []
+    for w in (0.0, 1e-2, 1e-1):
+        prob = build(*args, QT.QPTSIDWeights.create(dtype, internal_force_reg=w))[0]
+        res = solve_tsid_batch(prob)
+        assert np.all(np.asarray(res.qp.status) == QP.SOLVED), w
+        f = np.asarray(res.f)
+        ks = []
+        for k in range(N_STATES):
+            pts = np.stack([np.asarray(q["pose"][ft][0][k]) for ft in FEET])
+            Q = _internal_wrench_basis(pts, np.asarray(q["com"][k]))
+            ks.append(np.linalg.norm(Q.T @ f[k]))
+        internal.append(np.asarray(ks))
+    # (the cones, CoP bounds and f_min keep most of it at these random momentum rates)
+    assert np.all(internal[1] < internal[0]) and np.all(internal[2] < internal[1]), internal
 
 
 def test_iterate_at_iteration_limit_is_used_only_if_every_row_holds():
@@ -234,7 +291,10 @@ def test_closed_loop_qp_carry_and_sole_rectangles(setup):
 @pytest.mark.parametrize("module, argv, culprit", [
     ("experiments.qp_float32_accuracy", ["--force-reg", "0"], "--force-reg"),
     ("experiments.qp_float32_accuracy", ["--force-reg", "nan"], "--force-reg"),
+    ("experiments.qp_float32_accuracy", ["--internal-force-reg", "-1"], "--internal-force-reg"),
     ("experiments.qp_force_reg", ["--values", "1e-3", "-1e-3"], "--values"),
+    ("experiments.qp_force_reg", ["--values", "0"], "--values"),  # w_f = 0: no regularization left
+    ("experiments.qp_force_reg", ["--weight", "internal_force_reg", "--values", "0", "inf"], "--values"),
     ("experiments.qp_force_reg", ["--duration", "0.5"], "--duration"),
 ])
 def test_force_weight_studies_refuse_bad_values_before_computing(module, argv, culprit, capsys):

@@ -51,7 +51,13 @@ Cost (weighted tasks, :class:`QPTSIDWeights`):
 * posture (eq. 12): ``w_q ||qddot - qddot*||^2``;
 * frame tasks: ``w_i ||J_i nudot - rhs_i||^2`` for any extra ``(J_i, rhs_i, w_i)``;
 * the paper's force regularization ``w_f ||f_k||_{W_k}^2`` (``W_k`` in contact axes, ``f0 = 0``)
-  and ``w_nu ||nudot||^2`` (these make the Hessian positive definite).
+  and ``w_nu ||nudot||^2`` (these make the Hessian positive definite);
+* optional, ``w_i ||N_s f||_W^2`` (``internal_force_reg``, default 0): ``N_s`` the orthogonal
+  projector onto the null space of the centroidal map of the active surface contacts (their
+  internal wrench: with both feet down, the 6 directions of ``f`` that neither move the
+  momentum nor load the arms). It pins the load split between the feet without ``w_f``'s pull
+  of the total wrench toward zero (a CoM sag) and of load onto regulated arms; with one foot
+  down ``N_s = 0``.
 
 Sizes with the iCub (nv = 38, n = 32): two feet: ``nx = 50``, ``p = 18``, ``m_ineq = 98``
 (plus 64 with joint-acceleration bounds); four contacts (feet and two arm points):
@@ -104,10 +110,15 @@ class QPTSIDWeights:
     arm_force: Any = 1.0  # w_arm
     posture: Any = 1e-2  # w_q, per (rad/s^2)^2
     # w_f, times the contact weights W_k. With both feet down it alone fixes the internal force
-    # between them: float32 torques differ from float64 ones by 12.5 % (median) at 1e-4 and by
-    # 1.3 % at 1e-3, but 1e-3 pulls load onto regulated arms (about w_f f_foot / w_arm: 10 % of
-    # the 2 N arm force) and lowers the CoM (README, QP section, experiments.qp_force_reg).
+    # between them (unless w_i > 0): float32 torques differ from float64 ones by 12.5 % (median)
+    # at 1e-4 and by 1.3 % at 1e-3, but 1e-3 pulls load onto regulated arms (about
+    # w_f f_foot / w_arm: 10 % of the 2 N arm force) and lowers the CoM (README, QP section,
+    # experiments.qp_force_reg).
     force_reg: Any = 1e-4
+    # w_i: weights only the feet's internal wrench (the part of the active surface contacts'
+    # wrenches in the null space of their centroidal map), so, unlike w_f, it leaves the total
+    # contact wrench and the arm forces alone; 0 (the paper's cost) by default.
+    internal_force_reg: Any = 0.0
     nudot_reg: Any = 1e-6  # w_nu
 
     @staticmethod
@@ -379,9 +390,11 @@ def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence
     # force regularization in contact axes, arm wrench task
     reg = jnp.zeros((nx, nx), dtype)
     garm = jnp.zeros(nx, dtype)
+    Wall = jnp.zeros((6 * nc, 6 * nc), dtype)
     for k, kind in enumerate(kinds):
         B = _blockdiag2(rotations[k])  # world = B local
         Wk = B @ jnp.diag(cw[6 * k:6 * k + 6]) @ B.T
+        Wall = Wall.at[6 * k:6 * k + 6, 6 * k:6 * k + 6].set(Wk)
         blk = weights.force_reg * Wk
         tgt = jnp.zeros(6, dtype)
         if kind == POINT:
@@ -391,6 +404,13 @@ def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence
         sl = slice(nv + 6 * k, nv + 6 * k + 6)
         reg = reg.at[sl, sl].add(blk)
         garm = garm.at[sl].add(-tgt)
+    if nc:  # the feet's internal wrench: N_s = I - Cs^T (Cs Cs^T)^-1 Cs on the active surface rows
+        surf = jnp.concatenate([jnp.full(6, active[k] & (kind == SURFACE)) for k, kind in enumerate(kinds)]).astype(dtype)
+        Cs = Cmap * surf[None, :]
+        G = Cs @ Cs.T
+        G = G + jnp.finfo(dtype).eps * (1.0 + jnp.trace(G)) * jnp.eye(6, dtype=dtype)  # no surface down: Cs = 0
+        Ns = (jnp.eye(6 * nc, dtype=dtype) - Cs.T @ jnp.linalg.solve(G, Cs)) * surf[:, None] * surf[None, :]
+        reg = reg.at[nv:, nv:].add(weights.internal_force_reg * Ns.T @ Wall @ Ns)
     Hn = weights.nudot_reg * jnp.zeros((nx, nx), dtype).at[:nv, :nv].set(jnp.eye(nv, dtype=dtype))
     H = Hm + Hq + reg + Hn
     g = gm + gq + garm
