@@ -150,7 +150,7 @@ def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
     base = build(*args, QT.QPTSIDWeights.create(dtype))[0]
     w_i = 0.5
     withi = build(*args, QT.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0]
-    q = jax.vmap(lambda s: controller_quantities(robot, s, FEET))(inp["state"])
+    q = jax.jit(jax.vmap(lambda s: controller_quantities(robot, s, FEET)))(inp["state"])
     P = np.asarray(withi.H - base.H)
     assert np.max(np.abs(P[:, :38])) == 0 and np.max(np.abs(P[:, :, :38])) == 0
     for k in range(N_STATES):
