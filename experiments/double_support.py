@@ -6,7 +6,7 @@
                                          [--true-motor-seed N] [--true-motor-spread 0.3]
                                          [--true-motor-params FILE] [--torque-ks plant|K]
                                          [--delay-compensation] [--controller analytic|qp]
-                                         [--friction MU]
+                                         [--friction MU] [--qp-weight NAME=VALUE ...]
 
 The CoM reference is ``x_d(t) = x_0 + A sin(2 pi f_r t)`` along the transverse (world y)
 axis with A = 0.02 m, f_r = 0.15 Hz, starting after 1 s of settling; the posture is held at
@@ -47,7 +47,10 @@ Controller (``--controller``): ``analytic`` (default; eq. 16 + the prioritized T
 ``qp`` (:mod:`wbc_jax.control.qp_tsid`: friction cones, CoP and torque limits as hard
 constraints). ``--friction MU`` sets the friction coefficient of every geom of the plant
 (MuJoCo's sliding friction) and the QP controller's cone coefficient (default: the
-model's, 1.0). Added keys: ``controller``, ``friction``; ``max_friction_cone_ratio`` the
+model's, 1.0). ``--qp-weight NAME=VALUE`` (repeatable, with ``--controller qp``) sets a field
+of :class:`wbc_jax.control.qp_tsid.QPTSIDWeights`, e.g. ``internal_force_reg=1e-2``. Added
+keys: ``controller``, ``qp_weights`` (every weight of the QP's cost; ``null`` with the analytic
+controller), ``friction``; ``max_friction_cone_ratio`` the
 largest ``|f_t| / (mu f_n)`` of either foot's plant contact force (> 1: outside the Coulomb
 cone of ``mu``), ``max_commanded_friction_cone_ratio`` and ``min_commanded_cop_margin_m``
 the same ratio and the CoP's signed distance to the sole border (m, positive inside) of the
@@ -59,6 +62,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -151,6 +155,56 @@ def check_arguments(args):
     """``ValueError`` naming the option when the command-line options cannot give a run with
     metrics (the command line reports it as a usage error)."""
     check_duration(args.duration)
+    qp_weights_from_args(args)
+
+
+def qp_weights_from_args(args):
+    """The ``--qp-weight NAME=VALUE`` options as a dict of
+    :class:`wbc_jax.control.qp_tsid.QPTSIDWeights` fields (empty: the defaults); ``ValueError``
+    naming the option for an unknown field, a value that is not a finite number (negative, or
+    zero for any weight but ``internal_force_reg``, whose default is 0: the others keep the
+    cost positive definite or are the tasks themselves), a repeated field, or weights without
+    ``--controller qp``."""
+    import dataclasses
+
+    from wbc_jax.control.qp_tsid import QPTSIDWeights
+
+    items = getattr(args, "qp_weight", None) or []
+    if items and getattr(args, "controller", "analytic") != "qp":
+        raise ValueError(f"--qp-weight sets the QP controller's cost: it needs --controller qp, got {items}")
+    names = [f.name for f in dataclasses.fields(QPTSIDWeights)]
+    out = {}
+    for item in items:
+        name, sep, value = str(item).partition("=")
+        name = name.strip()
+        if not sep or name not in names:
+            raise ValueError(f"--qp-weight expects NAME=VALUE with NAME one of {', '.join(names)}, got {item!r}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"--qp-weight {name}: {value!r} is not a number") from None
+        least = 0.0 if name == "internal_force_reg" else None
+        if not math.isfinite(v) or v < 0 or (least is None and v == 0):
+            raise ValueError(f"--qp-weight {name} must be finite and {'>= 0' if least == 0.0 else '> 0'}, got {value}")
+        if name in out:
+            raise ValueError(f"--qp-weight {name} given twice")
+        out[name] = v
+    return out
+
+
+def apply_qp_weights(e, args):
+    """``e`` (a :func:`setup` dict) with the ``--qp-weight`` options in its parameters, and the
+    full set of weights for the metrics (``None`` with the analytic controller)."""
+    import dataclasses
+
+    from wbc_jax.control.qp_tsid import QPTSIDWeights
+
+    if getattr(args, "controller", "analytic") != "qp":
+        return e, None
+    p = e["params"]
+    w = QPTSIDWeights.create(p.q_des.dtype, **qp_weights_from_args(args))
+    return dict(e, params=dataclasses.replace(p, qp_weights=w)), {
+        f.name: float(getattr(w, f.name)) for f in dataclasses.fields(w)}
 
 
 def parse_args_checked(ap, argv, check=check_arguments):
@@ -294,6 +348,7 @@ def run(args):
     dtype = jnp.float32 if args.float32 else jnp.float64
     e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
               ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction)
+    e, qp_weights = apply_qp_weights(e, args)
     robot, plant, params, cfg, qpos0, centres, polys = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0",
                                                                         "centres", "polygons"))
     out = Path(args.out)
@@ -331,7 +386,8 @@ def run(args):
     metrics.update(actuation=args.actuation, ft_noise_torque=float(params.ft_noise[3]),
                    **{k: v for k, v in ev.items() if k not in metrics}, **extra)
     mu = float(params.friction)
-    metrics.update(controller=args.controller, friction=mu, **contact_quality(logs, polys, centres, mu))
+    metrics.update(controller=args.controller, qp_weights=qp_weights, friction=mu,
+                   **contact_quality(logs, polys, centres, mu))
     write_report(out / "metrics.json", metrics)
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     save_and_render(out, plant.mj_model, args)
@@ -410,6 +466,9 @@ def add_actuation_arguments(ap):
                     help="analytic (eq. 16 + prioritized TSID) or qp (inequality-constrained TSID)")
     ap.add_argument("--friction", type=float, default=None,
                     help="friction coefficient of the plant's geoms and of the QP controller's cones (default 1.0)")
+    ap.add_argument("--qp-weight", action="append", default=[], metavar="NAME=VALUE",
+                    help="a weight of the QP controller's cost (a QPTSIDWeights field, e.g. "
+                         "internal_force_reg=1e-2); repeatable; needs --controller qp")
 
 
 def add_render_arguments(ap):

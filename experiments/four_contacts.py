@@ -30,7 +30,7 @@ last 0.5 s), ``arm_force_N`` (mean normal force of each arm over its regulated w
 ``contact_times_s``; ``actuation``, ``torque_tracking_rms_Nm`` and ``torque_estimation_rms_Nm``
 over the whole run (the actuation options and these keys are those of
 :mod:`experiments.double_support`; with ``--actuation motor`` the estimator adds each arm's
-point contact while the FSM has it). ``--controller`` and ``--friction`` and their added
+point contact while the FSM has it). ``--controller``, ``--qp-weight`` and ``--friction`` and their added
 keys are those of :mod:`experiments.double_support`.
 """
 
@@ -46,9 +46,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.double_support import (add_actuation_arguments, add_render_arguments, contact_quality,
-                                        parse_args_checked, plot_feet_cop, run_metrics, save_and_render,
-                                        set_friction, sole_polygons, torque_metrics)
+from experiments.double_support import (add_actuation_arguments, add_render_arguments, apply_qp_weights,
+                                        contact_quality, parse_args_checked, plot_feet_cop, qp_weights_from_args,
+                                        run_metrics, save_and_render, set_friction, sole_polygons, torque_metrics)
 from wbc_jax._jsonfile import write_report
 
 ELBOW_DELTA = -0.28  # posture target of both elbows (rad, from home): 0.03 rad past the table surface
@@ -162,6 +162,7 @@ def run(args):
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
               ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque, controller=args.controller,
               friction=args.friction, start_elbow_delta=args.start_elbow_delta, posture_ramp=tuple(args.posture_ramp))
+    e, qp_weights = apply_qp_weights(e, args)
     cfg, polys = e["cfg"], e["polygons"]
     out = Path(args.out)
     actuation, extra = None, {}
@@ -205,7 +206,8 @@ def run(args):
     metrics.update(actuation=args.actuation, ft_noise_torque=float(e["params"].ft_noise[3]),
                    **torque_metrics(logs, np.ones(t.shape, bool), e["robot"].joint_names), **extra)
     mu = float(e["params"].friction)
-    metrics.update(controller=args.controller, friction=mu, **contact_quality(logs, polys, e["centres"], mu))
+    metrics.update(controller=args.controller, qp_weights=qp_weights, friction=mu,
+                   **contact_quality(logs, polys, e["centres"], mu))
     if "voltage" in logs:
         metrics.update(estimate_ok_fraction=float(np.mean(logs["estimate_ok"])),
                        actuation_ok_fraction=float(np.mean(logs["actuation_ok"])))
@@ -264,6 +266,7 @@ def check_arguments(args):
         raise ValueError(f"--posture-ramp START LENGTH needs START >= 0 and LENGTH > 0, got {[start, length]}")
     if not (math.isfinite(args.start_elbow_delta) and abs(args.start_elbow_delta) < 1.0):
         raise ValueError(f"--start-elbow-delta must be a finite angle below 1 rad in size, got {args.start_elbow_delta}")
+    qp_weights_from_args(args)
 
 
 def main(argv=None):

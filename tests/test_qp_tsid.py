@@ -303,3 +303,26 @@ def test_force_weight_studies_refuse_bad_values_before_computing(module, argv, c
     with pytest.raises(SystemExit) as e:
         importlib.import_module(module).main(argv + ["--out", "/nonexistent/never-written"])
     assert e.value.code == 2 and culprit in capsys.readouterr().err
+
+
+def test_qp_weight_options_reach_the_controller_parameters():
+    """``--qp-weight NAME=VALUE`` of the closed-loop experiments: the named fields change, the
+    others keep their defaults, in the parameters' dtype; the analytic controller has none."""
+    import argparse
+
+    from experiments import double_support as DS
+
+    e = DS.setup("iCubGazeboV2_5", duration=1.5, controller="qp")
+    args = argparse.Namespace(controller="qp", qp_weight=["internal_force_reg=1e-2", "force_reg=2e-4"])
+    e2, w = DS.apply_qp_weights(e, args)
+    defaults = QT.QPTSIDWeights()
+    assert w == dict({f: float(getattr(defaults, f)) for f in w}, internal_force_reg=1e-2, force_reg=2e-4)
+    qw = e2["params"].qp_weights
+    assert float(qw.internal_force_reg) == 1e-2 and float(qw.posture) == float(defaults.posture)
+    assert qw.force_reg.dtype == e["params"].q_des.dtype
+    assert e["params"].qp_weights.internal_force_reg == 0  # the input left alone
+    assert DS.apply_qp_weights(e, argparse.Namespace(controller="analytic", qp_weight=[]))[1] is None
+    with pytest.raises(ValueError, match="given twice"):
+        DS.qp_weights_from_args(argparse.Namespace(controller="qp", qp_weight=["force_reg=1", "force_reg=2"]))
+    with pytest.raises(ValueError, match="not a number"):
+        DS.qp_weights_from_args(argparse.Namespace(controller="qp", qp_weight=["posture=fast"]))
