@@ -67,7 +67,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from wbc_jax._jsonfile import write_report

@@ -219,7 +219,6 @@ def test_contradictory_contacts_are_reported(setup):
 
 
 def test_bad_input_gives_flag_and_finite_fallback_torque(setup):
-    robot = setup["robot"]
     qdd = np.asarray(setup["inputs"]["qdd"]).copy()
     qdd[1, 4] = np.nan  # NaN in the postural reference of robot 1
     prob, _, res, outs = _solve(setup, qdd=jnp.asarray(qdd))

@@ -363,11 +363,9 @@ def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence
         else:
             nrm = R[:, 2]
             t1, t2 = R[:, 0], R[:, 1]
-            z3 = jnp.zeros(3, dtype)
             fr = jnp.stack([t1 - mu_p * nrm, -t1 - mu_p * nrm, t2 - mu_p * nrm, -t2 - mu_p * nrm, -nrm])
             local = jnp.concatenate([fr, jnp.zeros((5, 3), dtype)], 1)
             dk = jnp.concatenate([jnp.zeros(4, dtype), -f_min[None]])
-            del z3
         Ck = jnp.zeros((local.shape[0], nx), dtype).at[:, nv + 6 * k:nv + 6 * k + 6].set(local)
         Cs.append(Ck)
         ds.append(jnp.where(active[k], dk, jnp.inf))
