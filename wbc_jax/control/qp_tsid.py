@@ -49,7 +49,7 @@ Cost (weighted tasks, :class:`QPTSIDWeights`):
 * regulated arm wrenches (section 4.4, ``w = w_d``): ``w_arm ||f_k - w_d,k||^2`` on the
   active point contacts;
 * posture (eq. 12): ``w_q ||qddot - qddot*||^2``;
-* frame tasks: ``w_i ||J_i nudot - rhs_i||^2`` for any extra ``(J_i, rhs_i, w_i)``;
+* frame tasks: ``w_j ||J_j nudot - rhs_j||^2`` for any extra ``(J_j, rhs_j, w_j)``;
 * the paper's force regularization ``w_f ||f_k||_{W_k}^2`` (``W_k`` in contact axes, ``f0 = 0``)
   and ``w_nu ||nudot||^2`` (these make the Hessian positive definite);
 * optional, ``w_i ||N_s f||_W^2`` (``internal_force_reg``, default 0): ``N_s`` the orthogonal
