@@ -182,9 +182,9 @@ def qp_weights_from_args(args):
             v = float(value)
         except ValueError:
             raise ValueError(f"--qp-weight {name}: {value!r} is not a number") from None
-        least = 0.0 if name == "internal_force_reg" else None
-        if not math.isfinite(v) or v < 0 or (least is None and v == 0):
-            raise ValueError(f"--qp-weight {name} must be finite and {'>= 0' if least == 0.0 else '> 0'}, got {value}")
+        zero_ok = name == "internal_force_reg"
+        if not math.isfinite(v) or v < 0 or (v == 0 and not zero_ok):
+            raise ValueError(f"--qp-weight {name} must be finite and {'>= 0' if zero_ok else '> 0'}, got {value}")
         if name in out:
             raise ValueError(f"--qp-weight {name} given twice")
         out[name] = v
