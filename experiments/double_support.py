@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import jax
@@ -160,10 +159,9 @@ def check_arguments(args):
 def qp_weights_from_args(args):
     """The ``--qp-weight NAME=VALUE`` options as a dict of
     :class:`wbc_jax.control.qp_tsid.QPTSIDWeights` fields (empty: the defaults); ``ValueError``
-    naming the option for an unknown field, a value that is not a finite number (negative, or
-    zero for any weight but ``internal_force_reg``, whose default is 0: the others keep the
-    cost positive definite or are the tasks themselves), a repeated field, or weights without
-    ``--controller qp``."""
+    naming the option for an unknown field, a value that is not a number or that
+    :meth:`~wbc_jax.control.qp_tsid.QPTSIDWeights.check` refuses, a repeated field, or weights
+    without ``--controller qp``."""
     import dataclasses
 
     from wbc_jax.control.qp_tsid import QPTSIDWeights
@@ -182,9 +180,10 @@ def qp_weights_from_args(args):
             v = float(value)
         except ValueError:
             raise ValueError(f"--qp-weight {name}: {value!r} is not a number") from None
-        zero_ok = name == "internal_force_reg"
-        if not math.isfinite(v) or v < 0 or (v == 0 and not zero_ok):
-            raise ValueError(f"--qp-weight {name} must be finite and {'>= 0' if zero_ok else '> 0'}, got {value}")
+        try:
+            v = QPTSIDWeights.check(name, v)
+        except ValueError as e:
+            raise ValueError(f"--qp-weight {e}") from None
         if name in out:
             raise ValueError(f"--qp-weight {name} given twice")
         out[name] = v

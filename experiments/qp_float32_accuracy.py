@@ -52,17 +52,19 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.batch < 1 or args.chunk < 1:
         ap.error(f"--batch and --chunk must be positive, got {args.batch} and {args.chunk}")
-    if args.force_reg is not None and not (np.isfinite(args.force_reg) and args.force_reg > 0):
-        ap.error(f"--force-reg must be positive and finite, got {args.force_reg}")
-    if args.internal_force_reg is not None and not (np.isfinite(args.internal_force_reg)
-                                                    and args.internal_force_reg >= 0):
-        ap.error(f"--internal-force-reg must be finite and >= 0, got {args.internal_force_reg}")
     jax.config.update("jax_enable_x64", True)
+    from wbc_jax.control import qp_tsid as QT
+
+    for option, name in (("--force-reg", "force_reg"), ("--internal-force-reg", "internal_force_reg")):
+        if getattr(args, name) is not None:
+            try:
+                QT.QPTSIDWeights.check(name, getattr(args, name))
+            except ValueError as e:
+                ap.error(f"{option}: {e}")
     import jax.numpy as jnp
 
     import wbc_jax
     from wbc_jax.control import qp as QP
-    from wbc_jax.control import qp_tsid as QT
 
     from experiments.qp_benchmark import tsid_problems
 

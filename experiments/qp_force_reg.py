@@ -114,13 +114,16 @@ def main(argv=None):
     ap.add_argument("--weight", choices=("force_reg", "internal_force_reg"), default="force_reg",
                     help="the weight the values set: w_f (default) or w_i")
     args = ap.parse_args(argv)
-    if args.weight == "force_reg" and not all(np.isfinite(v) and v > 0 for v in args.values):
-        ap.error(f"--values must be positive and finite, got {args.values}")
-    if not all(np.isfinite(v) and v >= 0 for v in args.values):
-        ap.error(f"--values must be finite and >= 0, got {args.values}")
     if not (np.isfinite(args.duration) and args.duration > 1.0):
         ap.error(f"--duration must exceed the 1 s settling, got {args.duration}")
     jax.config.update("jax_enable_x64", args.precision == "float64")
+    from wbc_jax.control.qp_tsid import QPTSIDWeights
+
+    try:
+        for v in args.values:
+            QPTSIDWeights.check(args.weight, v)
+    except ValueError as e:
+        ap.error(f"--values: {e}")
     import jax.numpy as jnp
 
     dtype = jnp.float64 if args.precision == "float64" else jnp.float32

@@ -122,6 +122,21 @@ class QPTSIDWeights:
     nudot_reg: Any = 1e-6  # w_nu
 
     @staticmethod
+    def check(name: str, value) -> float:
+        """``value`` as a float if it is a valid value of the weight ``name``; ``ValueError``
+        naming it otherwise: an unknown field, or a value that is not finite, is negative, or is
+        zero for any weight but ``internal_force_reg`` (whose default is 0; the others keep the
+        cost positive definite or are the tasks themselves)."""
+        names = [f.name for f in dataclasses.fields(QPTSIDWeights)]
+        if name not in names:
+            raise ValueError(f"unknown weight {name!r}; known: {', '.join(names)}")
+        v = float(value)
+        zero_ok = name == "internal_force_reg"
+        if not np.isfinite(v) or v < 0 or (v == 0 and not zero_ok):
+            raise ValueError(f"{name} must be finite and {'>= 0' if zero_ok else '> 0'}, got {value}")
+        return v
+
+    @staticmethod
     def create(dtype=None, **kw) -> "QPTSIDWeights":
         dtype = jnp.result_type(float) if dtype is None else dtype
         w = QPTSIDWeights(**kw)
