@@ -467,7 +467,10 @@ def arm_joint_masks(robot):
 
 def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: LoopConfig, state, t, fsm_state, com0,
             skin, q_hold=None):
-    """One controller step: joint torques (n,), next FSM state, and a log dict.
+    """One controller step: joint torques (n,), next FSM state, and a log dict (``com``,
+    ``com_des``, ``fsm``, ``tsid_ok``, ``dist_ok``, ``contact_points``, ``q_des`` (n,) the posture
+    reference of the step, arm postures held on contact included, ``f_star`` the commanded
+    contact wrenches; the QP controller adds its status).
 
     Contacts, in this order: left sole, right sole (wrenches in sole axes at the centre of the
     largest inscribed circle), left arm, right arm (wrenches in world axes at a nominal point
@@ -559,13 +562,13 @@ def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: Loop
                           f_min=params.qp_f_min, cop_margin=params.qp_cop_margin, contact_weights=weights,
                           wrench_des=w_d, weights=params.qp_weights, warm=warm, iters=cfg.qp_iters)
         log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok, contact_points=points,
-                   f_star=res.f.reshape(nc, 6), qp_status=res.qp.status, qp_used=res.used,
+                   q_des=q_des, f_star=res.f.reshape(nc, 6), qp_status=res.qp.status, qp_used=res.used,
                    qp_primal_residual=res.qp.primal_residual)
         return res.tau, fsm_state, (q_hold, res.qp.warm), log
     res = TSID.prioritized_tsid(q["M"], q["h"], jnp.concatenate(Jc, 0), jnp.concatenate(Jdnu), f_world,
                                 [(Jq, qdd_star)], active, n)
     log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok, contact_points=points,
-               f_star=f_world.reshape(nc, 6))
+               q_des=q_des, f_star=f_world.reshape(nc, 6))
     return res.tau, fsm_state, q_hold, log
 
 

@@ -56,6 +56,10 @@ cone of ``mu``), ``max_commanded_friction_cone_ratio`` and ``min_commanded_cop_m
 the same ratio and the CoP's signed distance to the sole border (m, positive inside) of the
 wrenches the controller commands (its ``f_star``: eq. 16 or the QP's), and with the QP
 controller ``qp_solved_fraction``, ``qp_used_fraction``, ``qp_status_counts``.
+Posture (:func:`posture_metrics`): ``posture_rms_error_rad`` and ``max_posture_error_rad``
+(with ``max_posture_error_joint``) of the joint positions against the posture reference over
+the evaluation window, and ``joints_at_limit`` (joint name: first time, s) the joints that
+reached a range limit of the plant during the run.
 """
 
 from __future__ import annotations
@@ -236,6 +240,31 @@ def torque_metrics(logs, window, joint_names):
     return out
 
 
+def posture_metrics(logs, window, mj_model, joint_names, at_limit_rad=1e-3):
+    """How far the posture strays from its reference over the control steps ``window``:
+    ``posture_rms_error_rad`` (RMS of ``q - q_des`` over the joints and steps),
+    ``max_posture_error_rad`` and its joint ``max_posture_error_joint``, and, over the whole
+    run, ``joints_at_limit`` the joints that came within ``at_limit_rad`` of a range limit of
+    the plant (``mj_model``; the contact forces of a joint limit are outside the controller's
+    model), each with the first time it did (s)."""
+    e = np.asarray(logs["q"])[window] - np.asarray(logs["q_des"])[window]
+    worst = np.max(np.abs(e), 0) if e.size else np.zeros(len(joint_names))
+    j = int(np.argmax(worst))
+    q, t = np.asarray(logs["q"]), np.asarray(logs["t"])
+    at_limit = {}
+    for k, name in enumerate(joint_names):
+        jid = mj_model.joint(name).id
+        if not mj_model.jnt_limited[jid]:
+            continue
+        lo, hi = mj_model.jnt_range[jid]
+        hit = (q[:, k] <= lo + at_limit_rad) | (q[:, k] >= hi - at_limit_rad)
+        if hit.any():
+            at_limit[name] = float(t[np.argmax(hit)])
+    return dict(posture_rms_error_rad=float(np.sqrt(np.mean(e ** 2))) if e.size else None,
+                max_posture_error_rad=float(worst[j]), max_posture_error_joint=joint_names[j],
+                joints_at_limit=at_limit)
+
+
 def contact_quality(logs, polys, centres, mu):
     """``max_friction_cone_ratio`` (plant feet forces), ``max_commanded_friction_cone_ratio``,
     ``min_commanded_cop_margin_m`` (the controller's foot wrenches ``f_star``, world axes at
@@ -385,7 +414,8 @@ def run(args):
                    **{k: v for k, v in ev.items() if k not in metrics}, **extra)
     mu = float(params.friction)
     metrics.update(controller=args.controller, qp_weights=qp_weights, friction=mu,
-                   **contact_quality(logs, polys, centres, mu))
+                   **contact_quality(logs, polys, centres, mu),
+                   **posture_metrics(logs, evaluation_window(t, cfg), plant.mj_model, robot.joint_names))
     write_report(out / "metrics.json", metrics)
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     save_and_render(out, plant.mj_model, args)

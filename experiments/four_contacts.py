@@ -31,7 +31,9 @@ last 0.5 s), ``arm_force_N`` (mean normal force of each arm over its regulated w
 over the whole run (the actuation options and these keys are those of
 :mod:`experiments.double_support`; with ``--actuation motor`` the estimator adds each arm's
 point contact while the FSM has it). ``--controller``, ``--qp-weight`` and ``--friction`` and their added
-keys are those of :mod:`experiments.double_support`.
+keys are those of :mod:`experiments.double_support`, as are the posture keys
+(``posture_rms_error_rad``, ``max_posture_error_rad``, ``max_posture_error_joint``,
+``joints_at_limit``), here over the whole run.
 """
 
 from __future__ import annotations
@@ -47,8 +49,9 @@ import mujoco
 import numpy as np
 
 from experiments.double_support import (add_actuation_arguments, add_render_arguments, apply_qp_weights,
-                                        contact_quality, parse_args_checked, plot_feet_cop, qp_weights_from_args,
-                                        run_metrics, save_and_render, set_friction, sole_polygons, torque_metrics)
+                                        contact_quality, parse_args_checked, plot_feet_cop, posture_metrics,
+                                        qp_weights_from_args, run_metrics, save_and_render, set_friction, sole_polygons,
+                                        torque_metrics)
 from wbc_jax._jsonfile import write_report
 
 ELBOW_DELTA = -0.28  # posture target of both elbows (rad, from home): 0.03 rad past the table surface
@@ -207,7 +210,8 @@ def run(args):
                    **torque_metrics(logs, np.ones(t.shape, bool), e["robot"].joint_names), **extra)
     mu = float(e["params"].friction)
     metrics.update(controller=args.controller, qp_weights=qp_weights, friction=mu,
-                   **contact_quality(logs, polys, e["centres"], mu))
+                   **contact_quality(logs, polys, e["centres"], mu),
+                   **posture_metrics(logs, np.ones(t.shape, bool), e["plant"].mj_model, e["robot"].joint_names))
     if "voltage" in logs:
         metrics.update(estimate_ok_fraction=float(np.mean(logs["estimate_ok"])),
                        actuation_ok_fraction=float(np.mean(logs["actuation_ok"])))

@@ -82,7 +82,8 @@ PARAMETERS = {
 # per-rollout metrics (the columns of a sweep's results besides the parameters); NaN marks a
 # metric that does not apply (e.g. the estimator error under ideal actuation)
 METRICS = {
-    "success": "not fell and both feet's CoP stayed inside their soles (min_cop_margin > 0) and the TSID never failed",
+    "success": "not fell and both feet's CoP stayed inside their soles (min_cop_margin > 0) and the TSID never failed "
+               "and no joint reached a limit of its range (joint_limit_s = 0)",
     "fell": "the base dropped more than 0.1 m below its height after the first control period",
     "fall_time_s": "first time the base was that low (NaN: never)",
     "com_rms_error_m": "norm of the RMS CoM error [x, y, z] over the evaluation window",
@@ -102,7 +103,13 @@ METRICS = {
     "estimator_error_rms_Nm": "(motor) RMS of the F/T-based joint-torque estimate minus the true joint torque at the "
                               "readings, over the evaluation window (NaN under ideal actuation)",
     "tsid_ok_fraction": "fraction of control steps whose TSID succeeded",
+    "posture_rms_error_rad": "RMS of the joint positions minus the posture reference over the joints and the "
+                             "evaluation window",
+    "max_posture_error_rad": "largest |q - q_des| of any joint over the evaluation window",
+    "joint_limit_s": "time with a joint within 1e-3 rad of a limit of its range (the joint limit's contact forces are "
+                     "outside the controller's model), whole run",
 }
+JOINT_LIMIT_TOL = 1e-3  # rad: a joint this close to a limit of its range counts as at the limit
 
 EVAL_PERIODS = 3  # the double-support experiment's evaluation window: 3 reference periods of 0.15 Hz
 REF_FREQUENCY = 0.15
@@ -181,9 +188,21 @@ def make_base(spec: BaseSpec) -> dict:
     limited = np.asarray(m.actuator_ctrllimited, bool)
     e["torque_limit"] = jnp.asarray(np.where(limited, np.minimum(-ctrl_range[:, 0], ctrl_range[:, 1]), np.inf), dtype)
     e["polygons_j"] = [jnp.asarray(v, dtype) for v in e["polygons"]]
+    e["joint_range"] = jnp.asarray(joint_ranges(m, robot.joint_names), dtype)
     e["spec"] = spec
     e["dtype"] = dtype
     return e
+
+
+def joint_ranges(m, joint_names):
+    """(n, 2) position range of each joint of the plant ``m`` (MuJoCo model), ``-inf, inf``
+    where unlimited: what ``joint_limit_s`` is measured against."""
+    out = np.full((len(joint_names), 2), [-np.inf, np.inf])
+    for k, name in enumerate(joint_names):
+        j = m.joint(name).id
+        if m.jnt_limited[j]:
+            out[k] = m.jnt_range[j]
+    return out
 
 
 def perturbed_inertials(pi0, body_rot, mass_error, com_shift):
@@ -294,13 +313,15 @@ class MetricsReducer:
     v_max: object  # () or None (ideal actuation)
     arm_force: jax.Array
     dtype: object
+    joint_range: jax.Array = None  # (n, 2) of :func:`joint_ranges`; None: no joint-limit metric (0)
 
     def init(self):
         z = jnp.zeros((), self.dtype)
         inf = jnp.asarray(jnp.inf, self.dtype)
         return dict(k=jnp.zeros((), jnp.int32), h0=z, fall_time=jnp.asarray(jnp.nan, self.dtype),
                     com_sq=jnp.zeros(3, self.dtype), n_win=z, margin=jnp.full(2, inf), cone=-inf, fn_min=inf,
-                    sat=z, trk_sq=z, est_sq=z, tsid=z, arm_first=jnp.full(2, inf), arm_err=-inf)
+                    sat=z, trk_sq=z, est_sq=z, tsid=z, arm_first=jnp.full(2, inf), arm_err=-inf, post_sq=z,
+                    post_max=z, at_limit=z)
 
     def update(self, a, log):
         cfg = self.cfg
@@ -319,11 +340,19 @@ class MetricsReducer:
             sat = sat | jnp.any(jnp.abs(log["voltage"]) >= self.v_max * (1 - 1e-6))
         trk = jnp.sum((log["tau_applied"] - log["tau"]) ** 2) / n
         est = jnp.sum((log["tau_hat"] - log["tau_applied_at_sample"]) ** 2) / n if "tau_hat" in log else 0.0
+        dq = log["q"] - log["q_des"]
+        at_limit = jnp.zeros((), bool)
+        if self.joint_range is not None:
+            lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
+            at_limit = jnp.any((log["q"] <= lo + JOINT_LIMIT_TOL) | (log["q"] >= hi - JOINT_LIMIT_TOL))
         out = dict(a, k=a["k"] + 1, h0=h0, fall_time=fall_time, com_sq=a["com_sq"] + wf * err ** 2,
                    n_win=a["n_win"] + wf, margin=jnp.minimum(a["margin"], margin),
                    cone=jnp.maximum(a["cone"], jnp.max(ft - self.mu * fn)), fn_min=jnp.minimum(a["fn_min"], fn.min()),
                    sat=a["sat"] + sat.astype(self.dtype) * cfg.control_dt, trk_sq=a["trk_sq"] + wf * trk,
-                   est_sq=a["est_sq"] + wf * est, tsid=a["tsid"] + log["tsid_ok"].astype(self.dtype))
+                   est_sq=a["est_sq"] + wf * est, tsid=a["tsid"] + log["tsid_ok"].astype(self.dtype),
+                   post_sq=a["post_sq"] + wf * jnp.mean(dq ** 2),
+                   post_max=jnp.maximum(a["post_max"], jnp.where(win, jnp.max(jnp.abs(dq)), 0.0)),
+                   at_limit=a["at_limit"] + at_limit.astype(self.dtype) * cfg.control_dt)
         if cfg.arms:
             skin = log["skin"]
             first = jnp.where(skin & jnp.isinf(a["arm_first"]), t, a["arm_first"])
@@ -340,7 +369,8 @@ class MetricsReducer:
         fell = ~jnp.isnan(a["fall_time"])
         margin = jnp.min(a["margin"])
         tsid_frac = a["tsid"] / jnp.maximum(a["k"], 1).astype(self.dtype)
-        return dict(success=(~fell) & (margin > 0) & (tsid_frac >= 1.0), fell=fell, fall_time_s=a["fall_time"],
+        return dict(success=(~fell) & (margin > 0) & (tsid_frac >= 1.0) & (a["at_limit"] == 0), fell=fell,
+                    fall_time_s=a["fall_time"],
                     com_rms_error_m=jnp.linalg.norm(com), com_rms_error_x_m=com[0], com_rms_error_y_m=com[1],
                     com_rms_error_z_m=com[2], min_cop_margin_l_m=a["margin"][0], min_cop_margin_r_m=a["margin"][1],
                     min_cop_margin_m=margin, max_friction_cone_violation_N=jnp.maximum(a["cone"], 0.0),
@@ -348,7 +378,8 @@ class MetricsReducer:
                     arm_force_rel_error=jnp.where(jnp.isfinite(a["arm_err"]), a["arm_err"], nan),
                     torque_saturation_s=a["sat"], torque_tracking_rms_Nm=jnp.sqrt(a["trk_sq"] / n_win),
                     estimator_error_rms_Nm=(jnp.sqrt(a["est_sq"] / n_win) if self.v_max is not None else nan),
-                    tsid_ok_fraction=tsid_frac)
+                    tsid_ok_fraction=tsid_frac, posture_rms_error_rad=jnp.sqrt(a["post_sq"] / n_win),
+                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"])
 
 
 def rollout_inputs(base: dict, p: dict, key):
@@ -356,7 +387,8 @@ def rollout_inputs(base: dict, p: dict, key):
     x = apply_parameters(base, p, key)
     act = x["actuation"]
     reducer = MetricsReducer(tuple(base["polygons_j"]), base["cfg"], x["mu"], base["torque_limit"],
-                             None if act is None else act.v_max, x["params"].arm_force, base["dtype"])
+                             None if act is None else act.v_max, x["params"].arm_force, base["dtype"],
+                             base.get("joint_range"))
     from experiments.closed_loop import ideal_actuation
 
     kwargs = dict(actuation=act if act is not None else ideal_actuation, sole_centres=base["centres"],

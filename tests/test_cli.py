@@ -293,6 +293,7 @@ def test_closed_loop_examples_write_their_folder(name):
     m = json.loads((folder / "metrics.json").read_text())
     duration = 1.8 if name == "four-contacts" else 1.05
     assert m["fell"] is False and m["duration_s"] == pytest.approx(duration)
+    assert m["joints_at_limit"] == {} and 0 < m["posture_rms_error_rad"] <= m["max_posture_error_rad"]
     assert "compiled in" in log  # the progress lines: compilation shown apart from the run
     import mujoco
 

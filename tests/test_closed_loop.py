@@ -83,3 +83,27 @@ def test_arm_force_metrics_of_the_four_contact_run():
     assert worst is None and never == ["l"] and set(t_contact) == {"r"} and set(mean_f) == {"r"}
     worst, _, t_contact, never = arm_force_metrics(t[:200], fsm[:200], fn[:200], 2.0)  # ends at 1.99 s
     assert worst is None and never == [] and set(t_contact) == {"l", "r"}
+
+
+
+def test_posture_metrics_name_the_worst_joint_and_the_limits_reached(robot):
+    """Posture error against the logged reference, over the window only; the joints that reach a
+    range limit of the plant model, with the first time they did."""
+    from experiments.double_support import posture_metrics
+
+    mj, names = robot.mj_model, list(robot.joint_names)
+    ranges = np.array([mj.jnt_range[mj.joint(k).id] for k in names])
+    n, T = len(names), 50
+    t = np.arange(T) * 0.01
+    q_des = np.tile(ranges.mean(1), (T, 1))  # mid-range: no joint near a limit
+    q = q_des.copy()
+    q[10:, names.index("l_elbow")] += 0.2  # the window's worst joint
+    tp = names.index("torso_pitch")
+    q[5, tp] += 0.3  # before the window: not counted in the errors (and within the range)
+    q[30:, tp] = q_des[30:, tp] = ranges[tp, 0]  # at its lower limit from 0.30 s, its reference too
+    out = posture_metrics(dict(q=q, q_des=q_des, t=t), t >= 0.1, mj, names)
+    assert out["max_posture_error_joint"] == "l_elbow" and out["max_posture_error_rad"] == pytest.approx(0.2)
+    assert out["posture_rms_error_rad"] == pytest.approx(np.sqrt(0.2 ** 2 / n))
+    assert out["joints_at_limit"] == {"torso_pitch": pytest.approx(0.30)}
+    still = posture_metrics(dict(q=q_des[:10], q_des=q_des[:10], t=t[:10]), np.zeros(10, bool), mj, names)
+    assert still["posture_rms_error_rad"] is None and still["joints_at_limit"] == {}

@@ -125,7 +125,7 @@ def test_metrics_match_the_full_logs(ref, logs_fn):
 
 
 def _check_metrics_against_full_logs(ref, logs_fn, r):
-    from experiments.double_support import evaluate, foot_cops
+    from experiments.double_support import evaluate, evaluation_window, foot_cops, posture_metrics
 
     cols = ref[2]
     d, base, run = logs_fn
@@ -146,6 +146,15 @@ def _check_metrics_against_full_logs(ref, logs_fn, r):
     sat = np.any(np.abs(logs["tau"]) >= np.asarray(base["torque_limit"]), -1) | \
         np.any(np.abs(logs["voltage"]) >= 1.0 - 1e-6, -1)
     np.testing.assert_allclose(got["torque_saturation_s"], sat.sum() * cfg.control_dt, atol=1e-12)
+    post = posture_metrics(logs, evaluation_window(logs["t"], cfg), base["plant"].mj_model, base["robot"].joint_names)
+    np.testing.assert_allclose(got["posture_rms_error_rad"], post["posture_rms_error_rad"], rtol=1e-7)
+    np.testing.assert_allclose(got["max_posture_error_rad"], post["max_posture_error_rad"], rtol=1e-7)
+    lo, hi = np.asarray(base["joint_range"]).T
+    at = np.any((logs["q"] <= lo + 1e-3) | (logs["q"] >= hi - 1e-3), -1)
+    assert got["joint_limit_s"] == pytest.approx(at.sum() * cfg.control_dt, abs=1e-12)
+    assert (got["joint_limit_s"] > 0) == bool(post["joints_at_limit"])
+    assert got["success"] == (not got["fell"] and got["min_cop_margin_m"] > 0 and got["tsid_ok_fraction"] == 1.0
+                              and got["joint_limit_s"] == 0)
     assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error")]))
     assert np.isnan(got["fall_time_s"]) == (not got["fell"]) and np.isnan(got["arm_force_rel_error"])
 
