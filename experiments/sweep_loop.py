@@ -142,7 +142,7 @@ def _cast_tree(tree, dtype):
 
 def make_base(spec: BaseSpec) -> dict:
     """Host side: the base experiment of ``spec`` (robot, plant, params, cfg, ...), checked."""
-    from experiments.closed_loop import LoopConfig, make_motor_actuation, true_motor_coefficients
+    from experiments.closed_loop import make_motor_actuation, true_motor_coefficients
 
     dtype = jnp.dtype(spec.dtype)
     if spec.experiment == "double_support":
