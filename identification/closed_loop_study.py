@@ -16,7 +16,9 @@ same (perturbed) plant.
 3. The double-support experiment of §4.4 (:mod:`experiments.double_support`, ideal torque
    actuation) on the perturbed plant with each controller model in turn: CAD, the two
    identified ones and the true one (its controller gains ``K_p^com = m omega^2`` use the
-   model's own mass). Reported: the CoM RMS tracking error and the CoP margin.
+   model's own mass). Reported: the CoM RMS tracking error, the CoP margin and the posture
+   (:func:`experiments.double_support.posture_metrics`: error against its reference, joints that
+   reached a limit).
 4. The open-loop contact-wrench estimation error (the estimator of §3.2) of the same models
    from noisy F/T readings (:func:`identification.benchmark.contact_estimation_errors`).
 
@@ -143,7 +145,8 @@ def run(robot_name="iCubGazeboV2_5", samples=4000, duration=1.0 + 3 / 0.15 + 0.5
             "com_rms_error_m": ev["com_rms_error_m"], "com_rms_error_norm_m": float(np.linalg.norm(ev["com_rms_error_m"])),
             "min_cop_margin_m": ev["min_cop_margin_m"], "fell": ev["fell"], "tsid_ok_fraction": ev["tsid_ok_fraction"],
             "model_mass_kg": float(total_mass(robot)), "max_rel_parameter_error_vs_true": float(
-                np.max(np.abs(pi - true)) / np.max(np.abs(true))), "wall_s": wall}
+                np.max(np.abs(pi - true)) / np.max(np.abs(true))), "wall_s": wall,
+            **DS.posture_metrics(logs, DS.evaluation_window(logs["t"], cfg), plant.mj_model, robot.joint_names)}
         _log(f"{label}: CoM RMS {res['rows'][label]['com_rms_error_norm_m']:.2e} m ({wall:.1f} s)")
     if contact_cases:
         pis = {k: np.asarray(r.inertial_params) for k, r in models.items()}
@@ -156,19 +159,27 @@ def run(robot_name="iCubGazeboV2_5", samples=4000, duration=1.0 + 3 / 0.15 + 0.5
     return res
 
 
+def _posture(row) -> str:
+    if "posture_rms_error_rad" not in row:
+        return "-"
+    return (f"{row['posture_rms_error_rad']:.3f} / {row['max_posture_error_rad']:.3f}; "
+            f"{len(row['joints_at_limit'])}")
+
+
 def table(res) -> str:
     lines = [f"plant mass {res['plant']['mass_kg']:.3f} kg (CAD {res['plant']['cad_mass_kg']:.3f} kg); "
              f"{res['identification']['samples']} noisy pole samples; double support {res['duration_s']:.1f} s; "
              f"{res['device']['kind']}", "",
              "| controller model | model mass kg | CoM RMS error mm [x, y, z] | norm mm | min CoP margin mm | "
+             "posture RMS / max (rad); joints at a limit | "
              "contact force / torque RMS, held-out excitation (N, N m) | same, wide random states |",
-             "|---|---:|---|---:|---:|---:|---:|"]
+             "|---|---:|---|---:|---:|---|---:|---:|"]
     for k, r in res["rows"].items():
         cw = r.get("contact_wrench_estimation", {})
         near, wide = cw.get("held_out_excitation", {}), cw.get("random_states", {})
         c = ", ".join(f"{1e3 * x:.2f}" for x in r["com_rms_error_m"])
         lines.append(f"| {k} | {r['model_mass_kg']:.3f} | [{c}] | {1e3 * r['com_rms_error_norm_m']:.2f} | "
-                     f"{1e3 * r['min_cop_margin_m']:.1f} | {near.get('force_rms_N', np.nan):.3f} / "
+                     f"{1e3 * r['min_cop_margin_m']:.1f} | {_posture(r)} | {near.get('force_rms_N', np.nan):.3f} / "
                      f"{near.get('torque_rms_Nm', np.nan):.4f} | {wide.get('force_rms_N', np.nan):.3f} / "
                      f"{wide.get('torque_rms_Nm', np.nan):.4f} |")
     return "\n".join(lines)
