@@ -54,8 +54,9 @@ each chunk with a JSON record beside it (``chunk_NNNNNN.json``: rows, timing, sh
 ``.npz``); a chunk counts as finished only when both exist and agree, so a sweep killed at any
 point resumes with the chunks it had finished and recomputes only the others. Once all are
 there: ``results.npz`` (all rows, consolidated), ``summary.json`` (``n_rollouts``,
-``success_rate``, ``rollouts_per_second``, ``robot_seconds_per_wall_second``, ``device``, the
-table of the most fragile settings), ``fragile.md`` and the maps ``success_map.png`` and
+``success_rate``, ``fell_rate``, ``joint_limit_rate`` (rollouts with ``joint_limit_s > 0``),
+``rollouts_per_second``, ``robot_seconds_per_wall_second``, ``device``, the table of the most
+fragile settings), ``fragile.md`` and the maps ``success_map.png`` and
 ``com_error_map.png``. Per-chunk ``.npz`` columns (NumPy only) rather than Arrow/Parquet: the
 results are a few dozen numeric columns of at most some 10^5 rows, the atomic-rename protocol
 needs whole files per chunk anyway, and NumPy is already a dependency.
@@ -776,9 +777,9 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     return summary
 
 
-SHOWN = ("n_rollouts", "success_rate", "fell_rate", "rollouts_per_second", "robot_seconds_per_wall_second",
-         "run_s", "compile_s", "wall_s_last_run", "device", "n_devices", "jax", "dtype", "cpu_sweep",
-         "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
+SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "rollouts_per_second",
+         "robot_seconds_per_wall_second", "run_s", "compile_s", "wall_s_last_run", "device", "n_devices", "jax",
+         "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
 
 
 def _cpu_subprocess(module, args, log):
@@ -846,7 +847,8 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
     fragile = fragile_settings(cols, varied)
     summary = dict(
         name=d["name"], n_rollouts=int(d["size"]), success_rate=float(np.mean(cols["success"])),
-        fell_rate=float(np.mean(cols["fell"])), rollouts_per_second=d["size"] / run_s,
+        fell_rate=float(np.mean(cols["fell"])), joint_limit_rate=float(np.mean(cols["joint_limit_s"] > 0)),
+        rollouts_per_second=d["size"] / run_s,
         robot_seconds_per_wall_second=d["size"] * d["duration"] / run_s, run_s=run_s,
         duration_s=d["duration"], device=recs[-1]["device"], n_devices=recs[-1]["n_devices"],
         jax=last.get("jax"), platform=last.get("platform"), dtype=d["dtype"], chunk_size=store.chunk_size,
@@ -879,6 +881,7 @@ def fragile_settings(cols, varied, top=10):
         rows.append(dict({k: float(uniq[g, j]) for j, k in enumerate(varied)}, n=int(sel.sum()),
                          success_rate=float(np.mean(cols["success"][sel])),
                          fell_rate=float(np.mean(cols["fell"][sel])),
+                         joint_limit_rate=float(np.mean(cols["joint_limit_s"][sel] > 0)),
                          com_rms_error_mm=float(1e3 * np.nanmean(cols["com_rms_error_m"][sel])),
                          min_cop_margin_mm=float(1e3 * np.nanmin(cols["min_cop_margin_m"][sel]))))
     rows.sort(key=lambda r: (r["success_rate"], -r["com_rms_error_mm"] if np.isfinite(r["com_rms_error_mm"]) else 0))
@@ -886,11 +889,12 @@ def fragile_settings(cols, varied, top=10):
 
 
 def fragile_markdown(rows, varied):
-    head = varied + ["n", "success", "fell", "CoM RMS (mm)", "min CoP margin (mm)"]
+    head = varied + ["n", "success", "fell", "joint at a limit", "CoM RMS (mm)", "min CoP margin (mm)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join([f"{r[k]:.4g}" for k in varied] + [
-            str(r["n"]), f"{r['success_rate']:.2f}", f"{r['fell_rate']:.2f}", f"{r['com_rms_error_mm']:.3g}",
+            str(r["n"]), f"{r['success_rate']:.2f}", f"{r['fell_rate']:.2f}", f"{r['joint_limit_rate']:.2f}",
+            f"{r['com_rms_error_mm']:.3g}",
             f"{r['min_cop_margin_mm']:.3g}"]) + " |")
     return "\n".join(lines)
 

@@ -276,6 +276,8 @@ def test_summary_and_plots(ref):
     for k in ("n_rollouts", "success_rate", "rollouts_per_second", "device"):
         assert k in s
     assert s["n_rollouts"] == SIZE and s["success_rate"] == pytest.approx(np.mean(cols["success"]))
+    assert s["fell_rate"] == pytest.approx(np.mean(cols["fell"]))
+    assert s["joint_limit_rate"] == pytest.approx(np.mean(cols["joint_limit_s"] > 0))
     assert (out / "success_map.png").stat().st_size > 0 and (out / "com_error_map.png").stat().st_size > 0
     assert s["fragile_table"].count("\n") == 2 + min(10, SIZE) - 1
     assert np.array_equal(cols["index"], np.arange(SIZE))
