@@ -16,7 +16,9 @@
 
 ``NAME`` is a parameter of :data:`experiments.sweep_loop.PARAMETERS` (gains, CoM reference,
 controller-model mass and CoM errors, friction, pushes, table height, F/T noise and bias, motor
-coefficient errors); parameters not named take their default. Grid ``SPEC``: a list of values,
+coefficient errors); parameters not named take their default, except that a ``four_contacts``
+design holds the CoM as that experiment does (``com_amplitude`` 0 unless the design varies or
+fixes it). Grid ``SPEC``: a list of values,
 ``{"linspace": [lo, hi]}`` or ``{"logspace": [lo, hi]}`` (geometric), optionally with
 ``"num"``; axes without ``num`` share the size: their counts multiply to ``size`` divided by the
 product of the fixed counts (prime factors spread as evenly as possible: 4096 over three axes is
@@ -259,6 +261,8 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
             _check_value(n, a["values"])
     d["parameters"], d["fixed"] = axes, fx
     varied = set(axes) | {n for n, v in fx.items() if isinstance(v, dict) or v != PARAMETERS[n].default}
+    if d["experiment"] == "four_contacts" and "com_amplitude" not in axes and "com_amplitude" not in fx:
+        fx["com_amplitude"] = 0.0  # the four-contact experiment holds the CoM: no sinusoid unless asked for
     needs_motor = [n for n in sorted(varied) if PARAMETERS[n].needs == "motor"]
     if needs_motor and d["actuation"] != "motor":
         raise E.DesignError(f"{needs_motor} act through the F/T torque estimator and the motors: they need "

@@ -86,7 +86,8 @@ METRICS = {
                "and no joint reached a limit of its range (joint_limit_s = 0)",
     "fell": "the base dropped more than 0.1 m below its height after the first control period",
     "fall_time_s": "first time the base was that low (NaN: never)",
-    "com_rms_error_m": "norm of the RMS CoM error [x, y, z] over the evaluation window",
+    "com_rms_error_m": "norm of the RMS CoM error [x, y, z] over the evaluation window (3 reference periods after "
+                       "settling; four contacts: the whole run)",
     "com_rms_error_x_m": "RMS of CoM minus reference along x over the evaluation window",
     "com_rms_error_y_m": "same, y",
     "com_rms_error_z_m": "same, z",
@@ -330,7 +331,9 @@ class MetricsReducer:
         h0 = jnp.where(a["k"] == 0, h, a["h0"])
         low = h < h0 - 0.1
         fall_time = jnp.where(jnp.isnan(a["fall_time"]) & low, t + cfg.control_dt, a["fall_time"])
-        win = (t >= cfg.settle) & (t <= cfg.settle + EVAL_PERIODS / REF_FREQUENCY)
+        # the experiments' evaluation windows: 3 reference periods after settling (double support),
+        # the whole run (four contacts, as experiments.four_contacts)
+        win = jnp.ones((), bool) if cfg.arms else (t >= cfg.settle) & (t <= cfg.settle + EVAL_PERIODS / REF_FREQUENCY)
         wf = win.astype(self.dtype)
         err = log["com"] - log["com_des"]
         margin, fn, ft = foot_cop_margins(log, self.polygons)

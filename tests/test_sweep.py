@@ -71,6 +71,11 @@ def test_default_design_and_grid_counts():
     assert len(t["index"]) == 4096 and len(np.unique(np.stack([t[k] for k in d["parameters"]], 1), axis=0)) == 4096
     np.testing.assert_allclose(t["ft_noise_torque"], 0.1 * t["ft_noise"])
     assert S._factor_counts(12, 3) == [3, 2, 2] and S._factor_counts(7, 2) == [7, 1]
+    # a four-contact design holds the CoM, as the experiment does, unless it asks for the sinusoid
+    fc = S.normalize_design({"experiment": "four_contacts", "parameters": {"table_height": [0.0, 0.01]}}, size=2)
+    assert S.expand_design(fc)["com_amplitude"].tolist() == [0.0, 0.0] and list(fc["parameters"]) == ["table_height"]
+    fc = S.normalize_design({"experiment": "four_contacts", "parameters": {"com_amplitude": [0.01, 0.02]}}, size=2)
+    assert S.expand_design(fc)["com_amplitude"].tolist() == [0.01, 0.02]
     r = S.normalize_design({"kind": "random", "parameters": {"friction": {"uniform": [0.5, 1.0]}}}, size=5)
     t = S.expand_design(r)
     assert t["friction"].shape == (5,) and np.all((t["friction"] >= 0.5) & (t["friction"] <= 1.0))
@@ -302,3 +307,41 @@ def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
     before = sorted(p.name for p in (tmp_path / "sweep").rglob("*"))  # (the command added its run.json)
     run_notebook(ROOT / "notebooks" / "05_sweep_study.ipynb", tmp_path, monkeypatch)
     assert sorted(p.name for p in (tmp_path / "sweep").rglob("*")) == before  # read, not recomputed
+
+
+@pytest.mark.parametrize("arms", [False, True])
+def test_reducer_windows_follow_the_experiments(arms):
+    """The in-loop reductions over synthetic logs: CoM and posture errors over 3 reference periods
+    after settling (double support) or over the whole run (four contacts, as
+    experiments.four_contacts); joint_limit_s counts the steps with any joint at a limit, over the
+    whole run, and a joint at a limit makes the rollout fail."""
+    from experiments.closed_loop import LoopConfig
+    from experiments.sweep_loop import MetricsReducer
+
+    cfg = LoopConfig(duration=0.3, settle=0.1, arms=arms)
+    square = jnp.asarray([[-0.05, -0.03], [0.05, -0.03], [0.05, 0.03], [-0.05, 0.03]])
+    red = MetricsReducer((square, square), cfg, jnp.asarray(1.0), jnp.full(3, 10.0), None, jnp.asarray(2.0),
+                         jnp.float64, jnp.asarray([[-1.0, 1.0]] * 3))
+    rng = np.random.default_rng(3)
+    T = 30
+    t = np.arange(T) * cfg.control_dt
+    com_err, q_err = rng.normal(size=(T, 3)) * 1e-3, rng.normal(size=(T, 3)) * 1e-2
+    q = q_err.copy()
+    q[25, 1] = 1.0  # at the upper limit for one step
+    acc = red.init()
+    for k in range(T):
+        log = dict(t=t[k], base_height=jnp.asarray(0.6), com=jnp.asarray(com_err[k]), com_des=jnp.zeros(3),
+                   foot_wrench_world=jnp.asarray([[0.0, 0.0, 160.0, 0.0, 0.0, 0.0]] * 2),
+                   sole_pos=jnp.zeros((2, 3)), sole_rot=jnp.tile(jnp.eye(3).reshape(1, 9), (2, 1)),
+                   tau=jnp.zeros(3), tau_applied=jnp.zeros(3), tsid_ok=jnp.asarray(True), q=jnp.asarray(q[k]),
+                   q_des=jnp.zeros(3), skin=jnp.zeros(2, bool), arm_wrench_world=jnp.zeros((2, 6)))
+        acc = red.update(acc, log)
+    out = red.finalize(acc)
+    win = np.ones(T, bool) if arms else t >= 0.1  # the window of 3 periods outlasts this run
+    np.testing.assert_allclose([out["com_rms_error_x_m"], out["com_rms_error_y_m"], out["com_rms_error_z_m"]],
+                               np.sqrt(np.mean(com_err[win] ** 2, 0)), rtol=1e-12)
+    e = q[win] - 0.0
+    np.testing.assert_allclose(out["posture_rms_error_rad"], np.sqrt(np.mean(e ** 2)), rtol=1e-12)
+    np.testing.assert_allclose(out["max_posture_error_rad"], np.max(np.abs(e)), rtol=1e-12)
+    assert float(out["joint_limit_s"]) == pytest.approx(cfg.control_dt) and not bool(out["success"])
+    assert float(out["min_cop_margin_m"]) == pytest.approx(0.03)
