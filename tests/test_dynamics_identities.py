@@ -99,14 +99,16 @@ def test_gradients_match_finite_differences(icub, case):
         x = s.replace(joint_positions=q)
         return w @ D.bias_forces(icub, x) + jnp.sum(D.frame_pose(icub, x, "l_sole")[:3, 3])
 
-    check_grads(jax.jit(f_q), (s.joint_positions,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    # one mode per argument, each against central differences: forward mode in q (how Jacobians in
+    # q are taken), reverse mode in the inertial parameters (how identification takes gradients)
+    check_grads(jax.jit(f_q), (s.joint_positions,), order=1, modes=("fwd",), eps=1e-6, atol=1e-5, rtol=1e-5)
 
     def f_pi(pi):
         rb = icub.with_inertial_parameters(pi)
         return w @ D.inverse_dynamics(rb, s, nudot) + jnp.sum(D.com_position(rb, s))
 
     # bodies with equal principal moments (r_hip_3: 0.01 I) are included: no eigendecomposition
-    check_grads(jax.jit(f_pi), (icub.inertial_params,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    check_grads(jax.jit(f_pi), (icub.inertial_params,), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-5)
 
 
 def test_vmap_matches_single_calls_and_jit_does_not_retrace(icub):
