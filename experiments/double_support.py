@@ -240,6 +240,16 @@ def torque_metrics(logs, window, joint_names):
     return out
 
 
+def joint_ranges(mj_model, joint_names):
+    """(n, 2) position range of each joint of a MuJoCo model, ``-inf, inf`` where unlimited."""
+    out = np.full((len(joint_names), 2), [-np.inf, np.inf])
+    for k, name in enumerate(joint_names):
+        j = mj_model.joint(name).id
+        if mj_model.jnt_limited[j]:
+            out[k] = mj_model.jnt_range[j]
+    return out
+
+
 def posture_metrics(logs, window, mj_model, joint_names, at_limit_rad=1e-3):
     """How far the posture strays from its reference over the control steps ``window``:
     ``posture_rms_error_rad`` (RMS of ``q - q_des`` over the joints and steps),
@@ -251,15 +261,9 @@ def posture_metrics(logs, window, mj_model, joint_names, at_limit_rad=1e-3):
     worst = np.max(np.abs(e), 0) if e.size else np.zeros(len(joint_names))
     j = int(np.argmax(worst))
     q, t = np.asarray(logs["q"]), np.asarray(logs["t"])
-    at_limit = {}
-    for k, name in enumerate(joint_names):
-        jid = mj_model.joint(name).id
-        if not mj_model.jnt_limited[jid]:
-            continue
-        lo, hi = mj_model.jnt_range[jid]
-        hit = (q[:, k] <= lo + at_limit_rad) | (q[:, k] >= hi - at_limit_rad)
-        if hit.any():
-            at_limit[name] = float(t[np.argmax(hit)])
+    lo, hi = joint_ranges(mj_model, joint_names).T
+    hit = (q <= lo + at_limit_rad) | (q >= hi - at_limit_rad)  # (T, n)
+    at_limit = {name: float(t[np.argmax(hit[:, k])]) for k, name in enumerate(joint_names) if hit[:, k].any()}
     return dict(posture_rms_error_rad=float(np.sqrt(np.mean(e ** 2))) if e.size else None,
                 max_posture_error_rad=float(worst[j]), max_posture_error_joint=joint_names[j],
                 joints_at_limit=at_limit)

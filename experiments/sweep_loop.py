@@ -189,21 +189,12 @@ def make_base(spec: BaseSpec) -> dict:
     limited = np.asarray(m.actuator_ctrllimited, bool)
     e["torque_limit"] = jnp.asarray(np.where(limited, np.minimum(-ctrl_range[:, 0], ctrl_range[:, 1]), np.inf), dtype)
     e["polygons_j"] = [jnp.asarray(v, dtype) for v in e["polygons"]]
+    from experiments.double_support import joint_ranges
+
     e["joint_range"] = jnp.asarray(joint_ranges(m, robot.joint_names), dtype)
     e["spec"] = spec
     e["dtype"] = dtype
     return e
-
-
-def joint_ranges(m, joint_names):
-    """(n, 2) position range of each joint of the plant ``m`` (MuJoCo model), ``-inf, inf``
-    where unlimited: what ``joint_limit_s`` is measured against."""
-    out = np.full((len(joint_names), 2), [-np.inf, np.inf])
-    for k, name in enumerate(joint_names):
-        j = m.joint(name).id
-        if m.jnt_limited[j]:
-            out[k] = m.jnt_range[j]
-    return out
 
 
 def perturbed_inertials(pi0, body_rot, mass_error, com_shift):
@@ -314,7 +305,7 @@ class MetricsReducer:
     v_max: object  # () or None (ideal actuation)
     arm_force: jax.Array
     dtype: object
-    joint_range: jax.Array = None  # (n, 2) of :func:`joint_ranges`; None: no joint-limit metric (0)
+    joint_range: jax.Array = None  # (n, 2) of :func:`experiments.double_support.joint_ranges`; None: no joint-limit metric (0)
 
     def init(self):
         z = jnp.zeros((), self.dtype)
