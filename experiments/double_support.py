@@ -240,6 +240,9 @@ def torque_metrics(logs, window, joint_names):
     return out
 
 
+JOINT_LIMIT_TOL = 1e-3  # rad: a joint this close to a limit of its range counts as at the limit
+
+
 def joint_ranges(mj_model, joint_names):
     """(n, 2) position range of each joint of a MuJoCo model, ``-inf, inf`` where unlimited."""
     out = np.full((len(joint_names), 2), [-np.inf, np.inf])
@@ -250,7 +253,7 @@ def joint_ranges(mj_model, joint_names):
     return out
 
 
-def posture_metrics(logs, window, mj_model, joint_names, at_limit_rad=1e-3):
+def posture_metrics(logs, window, mj_model, joint_names, at_limit_rad=JOINT_LIMIT_TOL):
     """How far the posture strays from its reference over the control steps ``window``:
     ``posture_rms_error_rad`` (RMS of ``q - q_des`` over the joints and steps),
     ``max_posture_error_rad`` and its joint ``max_posture_error_joint``, and, over the whole

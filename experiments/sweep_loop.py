@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from experiments.double_support import JOINT_LIMIT_TOL
 from wbc_jax.control import MomentumGains
 
 
@@ -110,7 +111,6 @@ METRICS = {
     "joint_limit_s": "time with a joint within 1e-3 rad of a limit of its range (the joint limit's contact forces are "
                      "outside the controller's model), whole run",
 }
-JOINT_LIMIT_TOL = 1e-3  # rad: a joint this close to a limit of its range counts as at the limit
 
 EVAL_PERIODS = 3  # the double-support experiment's evaluation window: 3 reference periods of 0.15 Hz
 REF_FREQUENCY = 0.15
