@@ -12,7 +12,9 @@ at every batch size (``vmap``):
   TSID);
 * ``svd_<rows>x<cols>_<algorithm>``: one thin SVD of the sizes the controller decomposes
   (TSID levels, force distribution) with each algorithm of ``jax.lax.linalg.SvdAlgorithm``
-  (those the backend lacks are reported as errors).
+  (those the backend lacks are reported as errors);
+* ``pinv_<rows>x<cols>``: the controller's pseudo-inverse of that size
+  (:func:`wbc_jax.control.tsid.pinv`: Householder QR to the small side, then the SVD).
 
 Prints milliseconds per call and per robot, writes JSON.
 """
@@ -56,8 +58,9 @@ SVD_SIZES = ((18, 50), (32, 62), (6, 12))
 def case_names():
     """The names of the timed cases, in order."""
     algorithms = [a.name.lower() for a in jax.lax.linalg.SvdAlgorithm if a.name != "DEFAULT"]
-    return ["plant_step", "control_step"] + [f"svd_{r}x{c}_{a}" for r, c in SVD_SIZES
-                                             for a in ["default"] + algorithms]
+    return (["plant_step", "control_step"] + [f"svd_{r}x{c}_{a}" for r, c in SVD_SIZES
+                                              for a in ["default"] + algorithms]
+            + [f"pinv_{r}x{c}" for r, c in SVD_SIZES])
 
 
 def selected_cases(prefixes):
@@ -82,6 +85,7 @@ def run(args):
     from experiments.closed_loop import LoopConfig, control, default_params, make_plant
     from experiments.double_support import sole_polygons
     from wbc_jax import RobotState
+    from wbc_jax.control.tsid import pinv
 
     dtype = jnp.float32 if args.float32 else jnp.float64
     robot = wbc_jax.load_robot(args.robot, scene="flat").astype(dtype)
@@ -130,6 +134,10 @@ def run(args):
                     s = jax.lax.linalg.svd(x, full_matrices=False, compute_uv=True, algorithm=alg)[1]
                     return x + 1e-9 * s.sum()
                 cases[f"svd_{name}_{alg.name.lower() if alg else 'default'}"] = (f, tile(a))
+
+            def g(x):
+                return x + 1e-9 * pinv(x, jnp.asarray(1e-6, x.dtype)).T
+            cases[f"pinv_{name}"] = (g, tile(a))
         cases = {n: v for n, v in cases.items() if n in wanted}
         for name, (f, x) in cases.items():
             try:

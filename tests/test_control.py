@@ -22,6 +22,7 @@ from wbc_jax import dynamics as D
 from wbc_jax.control import (S1, S2, S3, S4, S5, ControlError, MomentumGains, active_tasks, centroidal_wrench_map,
                              check_task_set, com_sinusoid, contact_mask, distribute_forces, foot_contact_frames,
                              fsm_step, momentum_rate_reference, prioritized_tsid, wrenches_to_world)
+from wbc_jax.control.tsid import SMALL_SVD, default_rcond, householder_qr, pinv, thin_svd_by_qr
 from wbc_jax.errors import ShapeError, UnknownNameError
 
 FEET = ("r_sole_contact", "l_sole_contact")  # eq. 14 order: right foot, left foot
@@ -495,6 +496,101 @@ def test_tsid_force_task_in_least_squares_and_gradients():
         g = jax.grad(lambda M, fs: jnp.sum(tsid1(M, q["h"], q["Jc"], q["Jdn"], fs, [task], act, 8).tau ** 2),
                      argnums=(0, 1))(q["M"], f_star)
         assert all(np.all(np.isfinite(x)) for x in g)
+
+
+pinv_jit = jax.jit(pinv)
+
+
+@jax.jit
+def pinv_by_qr(a, cutoff):
+    """The pseudo-inverse the GPU computes for a matrix with a side above SMALL_SVD."""
+    u, s, vh = thin_svd_by_qr(a)
+    keep = s > cutoff
+    return (vh.T * jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)) @ u.T
+
+
+@pytest.mark.parametrize("shape, rank", [((18, 50), 18), ((50, 18), 18), ((32, 62), 20), ((62, 40), 25),
+                                         ((6, 12), 6)])
+@pytest.mark.parametrize("fn", [pinv_jit, pinv_by_qr], ids=["pinv", "by_qr"])
+def test_pseudo_inverses_against_numpy(shape, rank, fn):
+    """The controller's pseudo-inverse (LAPACK SVD on the CPU) and the Householder-QR-then-SVD
+    one of the GPU equal numpy's to rounding, rank-deficient matrices included, in float64
+    and in float32 with the default cut-off; a cut-off between singular values discards
+    exactly those below it."""
+    rng = np.random.default_rng(sum(shape) + rank)
+    a = rng.normal(size=(shape[0], rank)) @ rng.normal(size=(rank, shape[1]))
+    s = np.linalg.svd(a, compute_uv=False)
+    assert np.sum(s > 1e-8 * s[0]) == rank
+    assert_rel(fn(a, 1e-8 * s[0]), np.linalg.pinv(a, rcond=1e-8), 1e-10)
+    p32 = fn(jnp.asarray(a, jnp.float32), jnp.float32(default_rcond(jnp.float32) * s[0]))
+    assert p32.dtype == jnp.float32
+    assert_rel(p32, np.linalg.pinv(a, rcond=1e-8), 2e-4 * s[0] / s[rank - 1])
+    cut = 0.5 * (s[rank // 2] + s[rank // 2 + 1])
+    U, S, Vt = np.linalg.svd(a, full_matrices=False)
+    keep = S > cut
+    assert_rel(fn(a, cut), (Vt[keep].T / S[keep]) @ U[:, keep].T, 1e-10)
+
+
+def test_householder_qr():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(50, 18))
+    x[:, 4] = 0.0  # a zero column: no reflection, R keeps a zero diagonal entry
+    x[:, 7] = x[:, 2] - 3.0 * x[:, 5]  # rank deficient
+    Q, R = jax.jit(householder_qr)(x)
+    assert Q.shape == (50, 18) and R.shape == (18, 18)
+    assert_rel(Q @ R, x, 1e-13)
+    assert_rel(Q.T @ Q, np.eye(18), 1e-14)
+    assert np.all(np.tril(np.asarray(R), -1) == 0)
+    # full column rank: the thin QR is unique up to column signs, so it matches numpy's
+    y = rng.normal(size=(62, 32))
+    Qy, Ry = jax.jit(householder_qr)(y)
+    Qn, Rn = np.linalg.qr(y)
+    sign = np.sign(np.diag(Ry)) * np.sign(np.diag(Rn))
+    assert_rel(Qy, Qn * sign, 1e-12)
+    assert_rel(Ry, Rn * sign[:, None], 1e-12)
+    with pytest.raises(ShapeError, match="at least as many rows"):
+        householder_qr(x.T)
+
+
+def _decompositions(jaxpr, platform, found):
+    """(primitive name, operand shape) of every matrix decomposition that ``jaxpr`` runs on
+    ``platform``, sub-jaxprs (loops, custom derivatives) included; of a
+    ``lax.platform_dependent`` choice only the branch that ``platform`` takes."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("svd", "eigh", "qr", "geqrf", "householder_product", "lu"):
+            found.append((eqn.primitive.name, tuple(eqn.invars[0].aval.shape)))
+        params = dict(eqn.params)
+        if params.get("branches_platforms"):
+            pairs = zip(params.pop("branches"), params["branches_platforms"])
+            params["branches"] = next(b for b, ps in pairs if ps is None or platform in ps)
+        for v in params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    _decompositions(inner, platform, found)
+    return found
+
+
+@pytest.mark.parametrize("n_contacts", [2, 4])
+def test_batched_tsid_decomposes_only_gpu_batchable_matrices_on_the_gpu(icub, icub_states, n_contacts):
+    """A vmapped TSID step of the iCub (two feet: x has 38 + 12 entries; four contacts: 62)
+    holds, on the GPU, only SVDs of at most SMALL_SVD x SMALL_SVD (the sizes cuSOLVER
+    decomposes in batch) and no other decomposition; on the CPU the SVDs of the full
+    matrices (LAPACK). Both paths equal numpy's pseudo-inverse (test above)."""
+    _, q = icub_states[0]
+    nj, k = icub.n_joints, 6 * n_contacts
+    rng = np.random.default_rng(n_contacts)
+    Jc = np.vstack([q["Jc"]] + [rng.normal(size=(6, 38))] * (n_contacts - 2))
+    args = (q["M"], q["h"], Jc, rng.normal(size=k), rng.normal(size=k) * 30,
+            [(np.hstack([np.zeros((nj, 6)), np.eye(nj)]), rng.normal(size=nj))], np.ones(n_contacts, bool))
+    batched = jax.tree.map(lambda a: jnp.stack([a, a]), args)
+    jaxpr = jax.make_jaxpr(jax.vmap(lambda *a: prioritized_tsid(*a, nj)))(*batched).jaxpr
+    nx, n0 = 38 + k, 6 + k
+    levels = [(n0, nx), (k, nx), (nj, nx)]  # hard constraints, force task, posture
+    gpu, cpu = _decompositions(jaxpr, "cuda", []), _decompositions(jaxpr, "cpu", [])
+    assert [shape for name, shape in gpu if name == "svd"] == [(2, min(r, c), min(r, c)) for r, c in levels], gpu
+    assert {name for name, _ in gpu} == {"svd"} and all(max(shape[1:]) <= SMALL_SVD for _, shape in gpu)
+    assert cpu == [("svd", (2,) + lv) for lv in levels], cpu
 
 
 def test_batched_control_equals_single_calls(icub_states):

@@ -59,6 +59,75 @@ def default_rtol(dtype) -> float:
     return 10.0 * float(jnp.finfo(dtype).eps) ** 0.5
 
 
+#: Largest matrix side handed to the SVD directly. cuSOLVER's batched Jacobi SVD, which is
+#: what a vmapped ``jnp.linalg.svd`` lowers to on an NVIDIA GPU, takes matrices up to 32 x 32;
+#: a larger one is decomposed one batch member after another (on an H100 a vmapped 18 x 50
+#: SVD costs 560 us per robot at batch 512, the 6 x 12 one 0.4 us).
+SMALL_SVD = 32
+
+
+def householder_qr(x):
+    """Thin QR ``x = Q R`` of ``x`` (m, k), ``m >= k``: ``Q`` (m, k) with orthonormal columns,
+    ``R`` (k, k) upper triangular, by ``k`` Householder reflections in a ``lax.fori_loop``.
+
+    Only matrix products and elementwise operations, so that ``vmap`` batches it on every
+    backend (a vmapped LAPACK/cuSOLVER QR need not be). A column that is already zero below
+    the diagonal gets no reflection, so rank-deficient ``x`` is fine. Not meant to be
+    differentiated (:func:`pinv` has its own derivative rule).
+    """
+    m, k = x.shape
+    if m < k:
+        raise ShapeError(f"householder_qr: x must have at least as many rows as columns, got {x.shape}")
+    rows = jnp.arange(m)
+
+    def reduce(j, carry):
+        R, V = carry
+        col = jnp.where(rows >= j, R[:, j], 0.0)
+        alpha = col[j]
+        norm = jnp.sqrt(jnp.sum(col * col))
+        v = col + jnp.where(alpha >= 0, norm, -norm) * (rows == j)
+        vn2 = jnp.sum(v * v)
+        pos = vn2 > 0
+        v = jnp.where(pos, v / jnp.sqrt(jnp.where(pos, vn2, 1.0)), 0.0)
+        R = R - 2.0 * jnp.outer(v, v @ R)
+        return R, V.at[:, j].set(v)
+
+    R, V = jax.lax.fori_loop(0, k, reduce, (x, jnp.zeros((m, k), x.dtype)))
+
+    def accumulate(i, Q):  # Q = H_0 H_1 ... H_{k-1} [I_k; 0], the last reflection first
+        v = V[:, k - 1 - i]
+        return Q - 2.0 * jnp.outer(v, v @ Q)
+
+    Q = jax.lax.fori_loop(0, k, accumulate, jnp.eye(m, k, dtype=x.dtype))
+    return Q, jnp.triu(R[:k])
+
+
+def thin_svd_by_qr(a):
+    """``u, s, vh`` of ``a`` (r, n), thin, by reducing ``a`` to its min(r, n)-square triangular
+    factor with :func:`householder_qr` first: an orthogonal transformation, which leaves the
+    singular values as they are, so that the SVD proper is of the small side only."""
+    r, n = a.shape
+    if r <= n:  # a^T = Q R, a = R^T Q^T = u s (Q w)^T with R^T = u s w^T
+        Q, R = householder_qr(a.T)
+        u, s, wh = jnp.linalg.svd(R.T, full_matrices=False)
+        return u, s, (Q @ wh.T).T
+    Q, R = householder_qr(a)  # a = Q R = (Q u) s vh
+    u, s, vh = jnp.linalg.svd(R, full_matrices=False)
+    return Q @ u, s, vh
+
+
+def _thin_svd(a):
+    """``u, s, vh`` of ``a`` (r, n), thin. On the CPU (LAPACK, one matrix after another
+    anyway) and for matrices of at most :data:`SMALL_SVD` a side: ``jnp.linalg.svd``. Elsewhere
+    (GPU) a larger matrix goes through :func:`thin_svd_by_qr`, so that a vmapped controller
+    stays batched; on the CPU that detour would cost a quarter of the closed loop's speed."""
+    r, n = a.shape
+    if max(r, n) <= SMALL_SVD or min(r, n) == 0:
+        return jnp.linalg.svd(a, full_matrices=False)
+    return jax.lax.platform_dependent(a, cpu=lambda x: tuple(jnp.linalg.svd(x, full_matrices=False)),
+                                      default=thin_svd_by_qr)
+
+
 @jax.custom_jvp
 def pinv(a, cutoff):
     """(n, r) Moore-Penrose pseudo-inverse of ``a`` (r, n) by a thin SVD, singular values
@@ -69,9 +138,11 @@ def pinv(a, cutoff):
     of higher priorities has all singular values at rounding level, and a threshold relative
     to ``max sigma(P)`` would invert that noise. Derivative: the Golub-Pereyra formula
     (valid where the rank is locally constant), not the SVD's, so repeated or zero singular
-    values give no NaN; ``cutoff`` is not differentiated.
+    values give no NaN; ``cutoff`` is not differentiated. Off the CPU, a matrix with a side
+    above :data:`SMALL_SVD` is reduced by a Householder QR before its SVD
+    (:func:`thin_svd_by_qr`), which keeps a vmapped controller batched on the GPU.
     """
-    u, s, vh = jnp.linalg.svd(a, full_matrices=False)
+    u, s, vh = _thin_svd(a)
     keep = s > cutoff
     s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
     return (vh.T * s_inv) @ u.T
