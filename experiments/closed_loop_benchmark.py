@@ -10,7 +10,8 @@ with its own gains: the CoM stiffness and momentum damping spread linearly betwe
 timed apart from the run. ``--chunk N`` runs a batch as sequential vmapped chunks of N robots
 (``jax.lax.map`` with ``batch_size``), which bounds memory. Prints a table and writes JSON:
 per batch ``compile_s``, ``run_s``, ``sim_seconds_per_wall_second`` (batch x duration / run_s),
-``robot_steps_per_second`` (plant steps of all robots per second), ``fell_fraction``.
+``robot_steps_per_second`` (plant steps of all robots per second), ``fell_fraction``; the JSON is
+rewritten after every batch.
 """
 
 from __future__ import annotations
@@ -94,11 +95,12 @@ def run(args):
         rows.append(row)
         print(f"batch {batch:6d}  compile {t_compile:7.1f} s  run {t_run:8.2f} s  "
               f"{row['sim_seconds_per_wall_second']:9.2f} sim-s/wall-s  fell {row['fell_fraction']:.3f}", flush=True)
-    result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
-                  control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
-                  device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
-                  n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())
-    out = write_report(args.out, result)
+        # rewritten after every batch, so a run stopped by a time limit keeps what it measured
+        result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
+                      control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
+                      device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
+                      n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())
+        out = write_report(args.out, result)
     print(f"wrote {out}")
     return result
 

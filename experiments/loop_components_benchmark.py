@@ -16,7 +16,7 @@ at every batch size (``vmap``):
 * ``pinv_<rows>x<cols>``: the controller's pseudo-inverse of that size
   (:func:`wbc_jax.control.tsid.pinv`: Householder QR to the small side, then the SVD).
 
-Prints milliseconds per call and per robot, writes JSON.
+Prints milliseconds per call and per robot, writes JSON (after every case).
 """
 
 from __future__ import annotations
@@ -150,9 +150,10 @@ def run(args):
             msg = (f"{row['ms_per_call']:10.3f} ms/call {row['us_per_robot']:10.2f} us/robot"
                    if "error" not in row else row["error"][:80])
             print(f"batch {batch:6d} {name:28s} {msg}", flush=True)
-    result = dict(precision="float32" if args.float32 else "float64", rows=rows, device=jax.devices()[0].device_kind,
-                  jax=jax.__version__, mujoco=mujoco.__version__)
-    out = write_report(args.out, result)
+            # rewritten after every case, so a run stopped by a time limit keeps what it measured
+            result = dict(precision="float32" if args.float32 else "float64", rows=rows,
+                          device=jax.devices()[0].device_kind, jax=jax.__version__, mujoco=mujoco.__version__)
+            out = write_report(args.out, result)
     print(f"wrote {out}")
     return result
 
