@@ -164,8 +164,8 @@ def qp_weights_from_args(args):
     """The ``--qp-weight NAME=VALUE`` options as a dict of
     :class:`wbc_jax.control.qp_tsid.QPTSIDWeights` fields (empty: the defaults); ``ValueError``
     naming the option for an unknown field, a value that is not a number or that
-    :meth:`~wbc_jax.control.qp_tsid.QPTSIDWeights.check` refuses, a repeated field, or weights
-    without ``--controller qp``."""
+    :meth:`~wbc_jax.control.qp_tsid.QPTSIDWeights.check` refuses, a repeated field, weights
+    without ``--controller qp``, or a ``--qp-iters`` below 1 or without ``--controller qp``."""
     import dataclasses
 
     from wbc_jax.control.qp_tsid import QPTSIDWeights
@@ -173,6 +173,12 @@ def qp_weights_from_args(args):
     items = getattr(args, "qp_weight", None) or []
     if items and getattr(args, "controller", "analytic") != "qp":
         raise ValueError(f"--qp-weight sets the QP controller's cost: it needs --controller qp, got {items}")
+    iters = getattr(args, "qp_iters", None)
+    if iters is not None:
+        if getattr(args, "controller", "analytic") != "qp":
+            raise ValueError(f"--qp-iters sets the QP controller's iterations: it needs --controller qp, got {iters}")
+        if iters < 1:
+            raise ValueError(f"--qp-iters must be a positive number of iterations, got {iters}")
     names = [f.name for f in dataclasses.fields(QPTSIDWeights)]
     out = {}
     for item in items:
@@ -195,8 +201,9 @@ def qp_weights_from_args(args):
 
 
 def apply_qp_weights(e, args):
-    """``e`` (a :func:`setup` dict) with the ``--qp-weight`` options in its parameters, and the
-    full set of weights for the metrics (``None`` with the analytic controller)."""
+    """``e`` (a :func:`setup` dict) with the ``--qp-weight`` options in its parameters and
+    ``--qp-iters`` in its loop configuration, and the full set of weights for the metrics
+    (``None`` with the analytic controller)."""
     import dataclasses
 
     from wbc_jax.control.qp_tsid import QPTSIDWeights
@@ -205,8 +212,10 @@ def apply_qp_weights(e, args):
         return e, None
     p = e["params"]
     w = QPTSIDWeights.create(p.q_des.dtype, **qp_weights_from_args(args))
-    return dict(e, params=dataclasses.replace(p, qp_weights=w)), {
-        f.name: float(getattr(w, f.name)) for f in dataclasses.fields(w)}
+    e = dict(e, params=dataclasses.replace(p, qp_weights=w))
+    if getattr(args, "qp_iters", None) is not None:
+        e["cfg"] = dataclasses.replace(e["cfg"], qp_iters=int(args.qp_iters))
+    return e, {f.name: float(getattr(w, f.name)) for f in dataclasses.fields(w)}
 
 
 def parse_args_checked(ap, argv, check=check_arguments):
@@ -420,7 +429,8 @@ def run(args):
     metrics.update(actuation=args.actuation, ft_noise_torque=float(params.ft_noise[3]),
                    **{k: v for k, v in ev.items() if k not in metrics}, **extra)
     mu = float(params.friction)
-    metrics.update(controller=args.controller, qp_weights=qp_weights, friction=mu,
+    metrics.update(controller=args.controller, qp_weights=qp_weights,
+                   qp_iters=cfg.qp_iters if args.controller == "qp" else None, friction=mu,
                    **contact_quality(logs, polys, centres, mu),
                    **posture_metrics(logs, evaluation_window(t, cfg), plant.mj_model, robot.joint_names))
     write_report(out / "metrics.json", metrics)
@@ -504,6 +514,9 @@ def add_actuation_arguments(ap):
     ap.add_argument("--qp-weight", action="append", default=[], metavar="NAME=VALUE",
                     help="a weight of the QP controller's cost (a QPTSIDWeights field, e.g. "
                          "internal_force_reg=1e-2); repeatable; needs --controller qp")
+    ap.add_argument("--qp-iters", type=int, default=None,
+                    help="interior-point iterations of the QP controller per control step, warm-started from "
+                         "the previous step (default 25); needs --controller qp")
 
 
 def add_render_arguments(ap):

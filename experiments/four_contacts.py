@@ -209,7 +209,8 @@ def run(args):
     metrics.update(actuation=args.actuation, ft_noise_torque=float(e["params"].ft_noise[3]),
                    **torque_metrics(logs, np.ones(t.shape, bool), e["robot"].joint_names), **extra)
     mu = float(e["params"].friction)
-    metrics.update(controller=args.controller, qp_weights=qp_weights, friction=mu,
+    metrics.update(controller=args.controller, qp_weights=qp_weights,
+                   qp_iters=e["cfg"].qp_iters if args.controller == "qp" else None, friction=mu,
                    **contact_quality(logs, polys, e["centres"], mu),
                    **posture_metrics(logs, np.ones(t.shape, bool), e["plant"].mj_model, e["robot"].joint_names))
     if "voltage" in logs:
