@@ -14,7 +14,8 @@ at every batch size (``vmap``):
   (TSID levels, force distribution) with each algorithm of ``jax.lax.linalg.SvdAlgorithm``
   (those the backend lacks are reported as errors);
 * ``pinv_<rows>x<cols>``: the controller's pseudo-inverse of that size
-  (:func:`wbc_jax.control.tsid.pinv`: Householder QR to the small side, then the SVD).
+  (:func:`wbc_jax.control.tsid.pinv`: off the CPU, a matrix with a side above 32 goes through
+  a Householder QR to its small side before the SVD; on the CPU, LAPACK's SVD directly).
 
 Prints milliseconds per call and per robot, writes JSON (after every case).
 """
