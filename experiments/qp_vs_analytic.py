@@ -46,6 +46,8 @@ def run_one(controller, args):
     from experiments.double_support import contact_quality, evaluate, setup
 
     e = setup(args.robot, duration=args.duration, controller=controller, friction=args.friction)
+    if controller == "qp" and args.qp_iters is not None:
+        e["cfg"] = dataclasses.replace(e["cfg"], qp_iters=args.qp_iters)
     p = e["params"]
     p = dataclasses.replace(p, com_amplitude=jnp.asarray(args.amplitude, p.q_des.dtype),
                             com_frequency=jnp.asarray(args.frequency, p.q_des.dtype))
@@ -108,10 +110,15 @@ def main(argv=None):
     ap.add_argument("--friction", type=float, default=0.3)
     ap.add_argument("--duration", type=float, default=3.0)
     ap.add_argument("--controllers", default="analytic,qp")
+    ap.add_argument("--qp-iters", type=int, default=None,
+                    help="interior-point iterations of the QP controller per control step (default: the loop's 25)")
     args = ap.parse_args(argv)
+    if args.qp_iters is not None and args.qp_iters < 1:
+        ap.error(f"--qp-iters must be a positive number of iterations, got {args.qp_iters}")
     jax.config.update("jax_enable_x64", True)
     out = dict(settings=dict(amplitude_m=args.amplitude, frequency_hz=args.frequency, friction=args.friction,
-                             duration_s=args.duration, axis="world y", robot=args.robot),
+                             duration_s=args.duration, axis="world y", robot=args.robot,
+                             qp_iters=args.qp_iters),
                jax=jax.__version__, device=jax.devices()[0].device_kind)
     d = Path(args.out)
     d.mkdir(parents=True, exist_ok=True)
