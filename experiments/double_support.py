@@ -177,8 +177,7 @@ def qp_weights_from_args(args):
     if iters is not None:
         if getattr(args, "controller", "analytic") != "qp":
             raise ValueError(f"--qp-iters sets the QP controller's iterations: it needs --controller qp, got {iters}")
-        if iters < 1:
-            raise ValueError(f"--qp-iters must be a positive number of iterations, got {iters}")
+        with_qp_iters(None, iters)
     names = [f.name for f in dataclasses.fields(QPTSIDWeights)]
     out = {}
     for item in items:
@@ -200,6 +199,19 @@ def qp_weights_from_args(args):
     return out
 
 
+def with_qp_iters(e, iters):
+    """``e`` (a :func:`setup` dict) with ``iters`` interior-point iterations per control step in
+    its loop configuration (``e`` itself for ``None``); ``ValueError`` naming ``--qp-iters``
+    below 1 (checked before ``e`` is used, so ``with_qp_iters(None, n)`` only validates)."""
+    import dataclasses
+
+    if iters is None:
+        return e
+    if iters < 1:
+        raise ValueError(f"--qp-iters must be a positive number of iterations, got {iters}")
+    return None if e is None else dict(e, cfg=dataclasses.replace(e["cfg"], qp_iters=int(iters)))
+
+
 def apply_qp_weights(e, args):
     """``e`` (a :func:`setup` dict) with the ``--qp-weight`` options in its parameters and
     ``--qp-iters`` in its loop configuration, and the full set of weights for the metrics
@@ -212,9 +224,7 @@ def apply_qp_weights(e, args):
         return e, None
     p = e["params"]
     w = QPTSIDWeights.create(p.q_des.dtype, **qp_weights_from_args(args))
-    e = dict(e, params=dataclasses.replace(p, qp_weights=w))
-    if getattr(args, "qp_iters", None) is not None:
-        e["cfg"] = dataclasses.replace(e["cfg"], qp_iters=int(args.qp_iters))
+    e = with_qp_iters(dict(e, params=dataclasses.replace(p, qp_weights=w)), getattr(args, "qp_iters", None))
     return e, {f.name: float(getattr(w, f.name)) for f in dataclasses.fields(w)}
 
 

@@ -43,11 +43,11 @@ def run_one(controller, args):
     import jax.numpy as jnp
 
     from experiments.closed_loop import compile_and_run, rollout
-    from experiments.double_support import contact_quality, evaluate, setup
+    from experiments.double_support import contact_quality, evaluate, setup, with_qp_iters
 
     e = setup(args.robot, duration=args.duration, controller=controller, friction=args.friction)
-    if controller == "qp" and args.qp_iters is not None:
-        e["cfg"] = dataclasses.replace(e["cfg"], qp_iters=args.qp_iters)
+    if controller == "qp":
+        e = with_qp_iters(e, args.qp_iters)
     p = e["params"]
     p = dataclasses.replace(p, com_amplitude=jnp.asarray(args.amplitude, p.q_des.dtype),
                             com_frequency=jnp.asarray(args.frequency, p.q_des.dtype))
@@ -113,8 +113,12 @@ def main(argv=None):
     ap.add_argument("--qp-iters", type=int, default=None,
                     help="interior-point iterations of the QP controller per control step (default: the loop's 25)")
     args = ap.parse_args(argv)
-    if args.qp_iters is not None and args.qp_iters < 1:
-        ap.error(f"--qp-iters must be a positive number of iterations, got {args.qp_iters}")
+    from experiments.double_support import with_qp_iters
+
+    try:
+        with_qp_iters(None, args.qp_iters)
+    except ValueError as e:
+        ap.error(str(e))
     jax.config.update("jax_enable_x64", True)
     out = dict(settings=dict(amplitude_m=args.amplitude, frequency_hz=args.frequency, friction=args.friction,
                              duration_s=args.duration, axis="world y", robot=args.robot,

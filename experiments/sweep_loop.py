@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.double_support import JOINT_LIMIT_TOL
+from experiments.double_support import JOINT_LIMIT_TOL, joint_ranges
 from wbc_jax.control import MomentumGains
 
 
@@ -189,8 +189,6 @@ def make_base(spec: BaseSpec) -> dict:
     limited = np.asarray(m.actuator_ctrllimited, bool)
     e["torque_limit"] = jnp.asarray(np.where(limited, np.minimum(-ctrl_range[:, 0], ctrl_range[:, 1]), np.inf), dtype)
     e["polygons_j"] = [jnp.asarray(v, dtype) for v in e["polygons"]]
-    from experiments.double_support import joint_ranges
-
     e["joint_range"] = jnp.asarray(joint_ranges(m, robot.joint_names), dtype)
     e["spec"] = spec
     e["dtype"] = dtype
