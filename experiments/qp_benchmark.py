@@ -1,7 +1,7 @@
 """Speed of the QP controller: per-step solve time at batch 1 and per-robot throughput.
 
     python -m experiments.qp_benchmark [--robot NAME_OR_MJCF] [--batch 1 16 256 4096] [--iters 30]
-                                       [--float32] [--repeats 20] [--ablate-iters 1 10]
+                                       [--float32] [--repeats 20] [--ablate-iters 1 10] [--ablate-bounds]
                                        [--out results/qp_benchmark.json]
 
 Problems: the two-foot QP-TSID of :mod:`wbc_jax.control.qp_tsid` (``nx = nv + 12``
@@ -15,7 +15,8 @@ of ``--repeats`` calls, ``block_until_ready``):
 
 * ``solve``: :func:`wbc_jax.control.qp.solve_qp` on the ``B`` prebuilt problems, the fixed
   number of interior-point iterations ``--iters`` on the ``n``-dimensional null space of the
-  equalities (the torque parametrization of :func:`wbc_jax.control.qp_tsid.build_qp_tsid`);
+  equalities (the torque parametrization of :func:`wbc_jax.control.qp_tsid.build_qp_tsid`),
+  the torque limits as bounds on it (``reduced_bounds``), as in the controller;
 * ``step``: the whole controller step for ``B`` robots: the model quantities
   (:func:`wbc_jax.dynamics.controller_quantities`: M, h, contact Jacobians, CoM), building
   the QP and solving it (:func:`wbc_jax.control.qp_tsid.qp_tsid`).
@@ -23,6 +24,8 @@ of ``--repeats`` calls, ``block_until_ready``):
 ``--ablate-iters K ...`` times the solve again at the largest batch with ``K`` iterations
 instead of ``--iters`` (same problems): the difference splits the solve into its fixed part
 (scaling, elimination of the equalities, start, status) and its cost per iteration.
+``--ablate-bounds`` does it again with the torque limits as ``2 n`` dense rows of the
+reduced problem (``reduced_bounds=False``, the solver before bounds were told apart).
 
 Printed as a table (microseconds per call and per robot); ``--out`` gets the JSON with the
 device, jax version, dtype, sizes and every number. Solved fraction per batch is reported.
@@ -119,6 +122,8 @@ def main(argv=None):
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--ablate-iters", type=int, nargs="*", default=[],
                     help="iteration counts to time the solve with at the largest batch")
+    ap.add_argument("--ablate-bounds", action="store_true",
+                    help="repeat the iteration ablation with the torque limits as dense rows")
     ap.add_argument("--out", default="results/qp_benchmark.json")
     args = ap.parse_args(argv)
     if not args.float32:
@@ -141,7 +146,8 @@ def main(argv=None):
         return r.tau, r.qp.status
 
     def solve(p):  # as in the controller: iterations on the torque-parametrized null space
-        r = QP.solve_qp(p.H, p.g, p.A, p.b, p.C, p.d, iters=args.iters, nullspace=(p.x0, p.Z))
+        r = QP.solve_qp(p.H, p.g, p.A, p.b, p.C, p.d, iters=args.iters, nullspace=(p.x0, p.Z),
+                        reduced_bounds=True)
         return r.x, r.status
 
     build_b, solve_b, step_b = jax.jit(jax.vmap(build)), jax.jit(jax.vmap(solve)), jax.jit(jax.vmap(step))
@@ -177,17 +183,21 @@ def main(argv=None):
     if args.ablate_iters:
         B = max(args.batch)
         p = build_b(states(B, seed=B))
-        for k in sorted(set(args.ablate_iters) | {args.iters}):
-            solve_k = jax.jit(jax.vmap(lambda q, k=k: QP.solve_qp(q.H, q.g, q.A, q.b, q.C, q.d, iters=k,
-                                                                  nullspace=(q.x0, q.Z)).x))
-            ablation.append(dict(batch=B, iters=k, solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats)))
-        if len(ablation) > 1:
-            (k0, t0), (k1, t1) = [(a["iters"], a["solve_us_per_call"]) for a in (ablation[0], ablation[-1])]
-            per_iter = (t1 - t0) / (k1 - k0)
-            print(f"batch {B}: " + ", ".join(f"{a['iters']} iterations {a['solve_us_per_call']:.1f} us"
-                                             for a in ablation)
-                  + f"; per iteration {per_iter:.1f} us per call ({per_iter / B:.4f} us per robot), "
-                  f"fixed part {t0 - k0 * per_iter:.1f} us per call")
+        for bounds in (True, False) if args.ablate_bounds else (True,):
+            part = []
+            for k in sorted(set(args.ablate_iters) | {args.iters}):
+                solve_k = jax.jit(jax.vmap(lambda q, k=k, b=bounds: QP.solve_qp(
+                    q.H, q.g, q.A, q.b, q.C, q.d, iters=k, nullspace=(q.x0, q.Z), reduced_bounds=b).x))
+                part.append(dict(batch=B, iters=k, reduced_bounds=bounds,
+                                 solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats)))
+            ablation += part
+            if len(part) > 1:
+                (k0, t0), (k1, t1) = [(a["iters"], a["solve_us_per_call"]) for a in (part[0], part[-1])]
+                per_iter = (t1 - t0) / (k1 - k0)
+                print(f"batch {B}, torque limits {'as bounds' if bounds else 'as dense rows'}: "
+                      + ", ".join(f"{a['iters']} iterations {a['solve_us_per_call']:.1f} us" for a in part)
+                      + f"; per iteration {per_iter:.1f} us per call ({per_iter / B:.4f} us per robot), "
+                      f"fixed part {t0 - k0 * per_iter:.1f} us per call")
     out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
                rows=rows, iteration_ablation=ablation, device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                jax=jax.__version__)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wbc_jax.control.qp import _ipm, BAD_INPUT, INFEASIBLE, SOLVED, QPWarmStart, solve_qp, two_sided
+from wbc_jax.control.qp import _ipm, _Rows, BAD_INPUT, INFEASIBLE, SOLVED, QPWarmStart, solve_qp, two_sided
 from wbc_jax.errors import ShapeError
 
 proxsuite = pytest.importorskip("proxsuite")
@@ -20,6 +20,11 @@ N, P, M = 50, 18, 98
 
 
 def problem(seed, n=N, p=P, m=M):
+    return problem_and_point(seed, n, p, m)[0]
+
+
+def problem_and_point(seed, n=N, p=P, m=M):
+    """A random problem and a point strictly inside its inequalities, on its equalities."""
     r = np.random.default_rng(seed)
     L = r.normal(size=(n, n))
     H = L @ L.T / n + 1e-2 * np.eye(n)
@@ -30,7 +35,7 @@ def problem(seed, n=N, p=P, m=M):
     # rows of very different scales, as in the TSID (kg m^2 next to N)
     A *= 10.0 ** r.uniform(-2, 2, size=(p, 1))
     C *= 10.0 ** r.uniform(-2, 2, size=(m, 1))
-    return H, g, A, A @ xf, C, C @ xf + r.uniform(0, 1, size=m)
+    return (H, g, A, A @ xf, C, C @ xf + r.uniform(0, 1, size=m)), xf
 
 
 def reference(H, g, A, b, C, d):
@@ -143,6 +148,90 @@ def test_two_sided_rows_and_switched_off_rows():
     qp.solve()
     assert qp.results.info.status == proxsuite.proxqp.PROXQP_SOLVED
     np.testing.assert_allclose(np.asarray(res.x), qp.results.x, atol=1e-6 * (1 + np.max(np.abs(qp.results.x))))
+
+
+def bounded_problem(seed):
+    """A problem of TSID shape posed with a null-space basis ``x = x0 + Z w`` whose first ``2 r``
+    inequality rows bound ``w`` one entry at a time (``C_j = c_j Z^+_j``, so ``C_j Z = c_j e_j``),
+    as the torque limits do in the QP-TSID. Half the bounds cut the solution without them
+    halfway toward a point strictly inside every row, so the problem stays feasible."""
+    (H, g, A, b, C, d), xf = problem_and_point(seed)
+    r = np.random.default_rng(seed)
+    U, sv, Vt = np.linalg.svd(A)
+    Z = Vt[len(sv):].T * r.uniform(0.5, 2.0, size=N - P)  # a basis, not orthonormal
+    x0 = np.linalg.lstsq(A, b, rcond=None)[0] + Z @ r.normal(size=N - P)
+    Zp = np.linalg.pinv(Z)
+    w_opt, w_in = Zp @ (reference(H, g, A, b, C, d) - x0), Zp @ (xf - x0)
+    w_mid = 0.5 * (w_opt + w_in)  # strictly inside the general rows
+    cut = r.uniform(size=N - P) < 0.5
+    edge = w_mid + 0.5 * (w_opt - w_mid)
+    hi = np.where(cut & (w_opt > w_mid), edge, np.maximum(w_opt, w_mid) + 1.0)
+    lo = np.where(cut & (w_opt <= w_mid), edge, np.minimum(w_opt, w_mid) - 1.0)
+    cu, cl = 10.0 ** r.uniform(-2, 2, size=(2, N - P))
+    Cb = np.vstack([cu[:, None] * Zp, -cl[:, None] * Zp])
+    db = np.concatenate([cu * (hi + Zp @ x0), -cl * (lo + Zp @ x0)])
+    return (H, g, A, b, np.vstack([Cb, C]), np.concatenate([db, d])), (x0, Z), (lo, hi)
+
+
+def test_rows_operator_matches_the_dense_rows():
+    r = np.random.default_rng(3)
+    n, mg = 6, 5
+    a, G = r.normal(size=2 * n), r.normal(size=(mg, n))
+    dense = np.vstack([np.diag(a[:n]), np.diag(a[n:]), G])
+    rows = _Rows(jnp.asarray(a), jnp.asarray(G))
+    w, z = r.normal(size=n), r.normal(size=2 * n + mg)
+    assert rows.m == 2 * n + mg
+    np.testing.assert_allclose(np.asarray(rows.matvec(w)), dense @ w, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(rows.rmatvec(z)), dense.T @ z, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(rows.gram(jnp.asarray(z * z))), dense.T @ np.diag(z * z) @ dense,
+                               rtol=1e-13, atol=1e-13)
+
+
+solve_ns = jax.jit(solve_qp, static_argnames=("iters", "reduced_bounds"))
+
+
+def test_reduced_bounds_give_the_dense_solution():
+    """The bound rows treated elementwise (``reduced_bounds``) solve the same problem as the
+    same rows treated as dense rows, and as ProxQP, with some bounds active."""
+    for seed in (20, 21):
+        prob, ns, (lo, hi) = bounded_problem(seed)
+        args = [jnp.asarray(a) for a in prob]
+        ns = tuple(jnp.asarray(v) for v in ns)
+        fast = solve_ns(*args, nullspace=ns, reduced_bounds=True)
+        dense = solve_ns(*args, nullspace=ns)
+        assert int(fast.status) == SOLVED and int(dense.status) == SOLVED
+        x_ref = reference(*prob)
+        scale = 1 + np.max(np.abs(x_ref))
+        assert np.max(np.abs(np.asarray(fast.x) - x_ref)) <= 1e-6 * scale
+        assert np.max(np.abs(np.asarray(fast.x) - np.asarray(dense.x))) <= 1e-9 * scale
+        np.testing.assert_allclose(np.asarray(fast.z), np.asarray(dense.z), rtol=1e-6, atol=1e-9)
+        w = np.linalg.pinv(np.asarray(ns[1])) @ (np.asarray(fast.x) - np.asarray(ns[0]))
+        n_active = np.sum(np.isclose(w, hi, atol=1e-7)) + np.sum(np.isclose(w, lo, atol=1e-7))
+        assert n_active >= 3, n_active
+        assert np.all(w <= hi + 1e-7) and np.all(w >= lo - 1e-7)
+
+
+def test_last_iterate_that_passed_the_status_test_is_kept():
+    """Problem 21 (bounds active): the iterate passes the status test after about 12
+    iterations; driving its complementarity on toward the freezing test (module doc, 4) then
+    loses dual accuracy (the reduced dual residual grows from 2e-10 to 3e-3 by iteration 30).
+    The solver returns the passing iterate: solved, with the dual residual of a solution."""
+    prob, ns, _ = bounded_problem(21)
+    args = [jnp.asarray(a) for a in prob]
+    res = solve_ns(*args, nullspace=tuple(jnp.asarray(v) for v in ns), iters=30)
+    assert int(res.status) == SOLVED
+    x_ref = reference(*prob)
+    assert np.max(np.abs(np.asarray(res.x) - x_ref)) <= 1e-9 * (1 + np.max(np.abs(x_ref)))
+    assert float(res.dual_residual) <= 1e-7 * (1 + np.max(np.abs(prob[1])))
+
+
+def test_reduced_bounds_need_a_null_space_and_enough_rows():
+    prob, (x0, Z), _ = bounded_problem(22)
+    with pytest.raises(ValueError, match="reduced_bounds needs nullspace"):
+        solve_qp(*prob, reduced_bounds=True)
+    H, g, A, b, C, d = prob
+    with pytest.raises(ShapeError, match="at least 2 r"):
+        solve_qp(H, g, A, b, C[:10], d[:10], nullspace=(x0, Z), reduced_bounds=True)
 
 
 def test_infeasible_inequalities_are_reported():

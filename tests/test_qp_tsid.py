@@ -111,6 +111,40 @@ def test_matches_reference_and_meets_every_constraint(setup):
             assert y0 + 0.005 - 1e-6 <= cop[1] <= y1 - 0.005 + 1e-6
 
 
+def test_active_torque_limits_match_reference_and_dense_rows(setup):
+    """Torque limits tightened to 90 % of the four largest torques of each state's solution:
+    they become active, and the solution (the torque rows treated as bounds on tau, the
+    solver's ``reduced_bounds``) equals ProxQP's and that of the same rows treated as dense rows."""
+    prob, _, res, out = _solve(setup)
+    n = 32
+    tau = np.asarray(out.tau)
+    d = np.asarray(prob.d).copy()
+    tight = np.argsort(-np.abs(tau), axis=1)[:, :4]
+    for k in range(N_STATES):
+        j = tight[k]
+        tm = 0.9 * np.abs(tau[k, j])
+        h_j = np.asarray(prob.t0[k])[j]
+        d[k, j], d[k, n + j] = tm - h_j, tm + h_j
+    prob = prob._replace(d=jnp.asarray(d))
+    fast = solve_tsid_batch(prob)
+    dense = jax.jit(jax.vmap(lambda p: QP.solve_qp(p.H, p.g, p.A, p.b, p.C, p.d, iters=30,
+                                                   nullspace=(p.x0, p.Z))))(prob)
+    assert np.all(np.asarray(fast.qp.status) == QP.SOLVED) and np.all(np.asarray(dense.status) == QP.SOLVED)
+    n_active = 0
+    for k in range(N_STATES):
+        x_ref = reference(*_np(prob, k))
+        x, scale = np.asarray(fast.qp.x[k]), 1 + np.max(np.abs(x_ref))
+        assert np.max(np.abs(x - x_ref)) <= 1e-6 * scale, k
+        # two solutions each accurate to the solver's tolerance (1e-8, scaled residuals); one
+        # state here ends about 1e-8 (relative) from ProxQP's either way
+        assert np.max(np.abs(x - np.asarray(dense.x[k]))) <= 10 * QP.default_tol(np.float64) * scale, k
+        t = np.asarray(fast.tau[k])[tight[k]]
+        tm = 0.9 * np.abs(tau[k, tight[k]])
+        assert np.all(np.abs(t) <= tm + 1e-6), k
+        n_active += int(np.sum(np.abs(np.abs(t) - tm) <= 1e-6))
+    assert n_active >= N_STATES, n_active
+
+
 def test_inactive_contact_has_zero_wrench(setup):
     active = jnp.asarray(np.tile([True, False], (N_STATES, 1)))
     prob, _, res, _ = _solve(setup, active=active)

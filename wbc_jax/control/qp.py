@@ -54,12 +54,17 @@ Algorithm
    the null space of ``A``), the inequalities ``(C P) w <= d - C x0`` and no equality.
 4. **Mehrotra predictor-corrector** on the reduced problem with slacks ``s`` and multipliers
    ``z``: per iteration one Cholesky factorization of ``Q + G^T diag(z/s) G`` (``n x n``) and
-   two pairs of triangular solves. A **fixed** number of iterations ``iters`` (static): no
+   two pairs of triangular solves. Rows that bound one entry of ``w`` each
+   (``reduced_bounds``: the torque limits of the TSID in its torque parametrization) enter
+   through their diagonal coefficients only: elementwise products and a diagonal term of
+   ``G^T diag(z/s) G``. A **fixed** number of iterations ``iters`` (static): no
    data-dependent Python control flow, the same work for every problem of a batch; once a
    problem has converged past the status test below (residuals under ``1e-3 tol``, mean
    complementarity under ``1e-5 tol`` absolute) its iterate is frozen (a zero step), and a
    step that would be non-finite (the factorization breaking down as ``z/s`` grows) is not
-   taken.
+   taken. The last iterate that passed the status test is kept: should the final one fail
+   it (near a degenerate solution, driving the complementarity toward the freezing test can
+   cost dual accuracy as ``z/s`` grows), that one is returned.
 5. **Warm start** (``warm=QPWarmStart(x, z)``, e.g. the previous control step's solution
    carried in a ``lax.scan``): ``w`` from ``x``, ``s = max(h - G w, theta)``,
    ``z = max(z, theta)`` with ``theta = 1e-3`` (in scaled units, so that the start stays
@@ -89,7 +94,9 @@ Algorithm
    everywhere); it is zero where ``status != SOLVED``.
 
 Cost per problem and iteration: about ``m n^2`` (forming ``G^T D G``) ``+ n^3 / 3``
-(Cholesky) ``+ 4 n^2`` flops, plus ``O((n + p) n^2)`` once for the elimination.
+(Cholesky) ``+ 4 n^2`` flops, plus ``O((n + p) n^2)`` once for the elimination; ``m``
+counts the general rows only (bound rows add ``O(n)``): for the two-foot iCub TSID
+(``n = 32``) 34 of its 98 rows, the 64 torque-limit rows being bounds.
 """
 
 from __future__ import annotations
@@ -184,47 +191,94 @@ def _rownorm(M):
     return jnp.where(r > 0, r, 1.0)
 
 
+class _Rows(NamedTuple):
+    """The inequality rows ``G w <= h`` of the reduced problem: ``a`` (2n,) the coefficients
+    of the bound rows ``a_j w_j <= h_j``, ``a_{n+j} w_j <= h_{n+j}`` (``j < n``; empty when
+    the problem has none) followed by the general rows ``G`` (m_g, n). Products with the
+    bound rows are elementwise, and their part of ``G^T D G`` is diagonal."""
+
+    a: Any
+    G: Any
+
+    @property
+    def m(self) -> int:
+        return self.a.shape[0] + self.G.shape[0]
+
+    def matvec(self, w):  # G w
+        if self.a.shape[0] == 0:
+            return self.G @ w
+        return jnp.concatenate([self.a * jnp.tile(w, 2), self.G @ w])
+
+    def rmatvec(self, z):  # G^T z
+        nb = self.a.shape[0]
+        if nb == 0:
+            return self.G.T @ z
+        az = self.a * z[:nb]
+        return az[:nb // 2] + az[nb // 2:] + self.G.T @ z[nb:]
+
+    def gram(self, r):  # G^T diag(r) G
+        nb = self.a.shape[0]
+        K = (self.G.T * r[nb:]) @ self.G
+        if nb == 0:
+            return K
+        ar = self.a * self.a * r[:nb]
+        return K + jnp.diag(ar[:nb // 2] + ar[nb // 2:])
+
+
 def _ipm(Q, c, G, h, tol):
-    """Mehrotra predictor-corrector for min 1/2 w'Qw + c'w s.t. G w + s = h, s >= 0."""
+    """Mehrotra predictor-corrector for min 1/2 w'Qw + c'w s.t. G w + s = h, s >= 0
+    (``G`` a dense (m, n) matrix or :class:`_Rows`)."""
     n = Q.shape[0]
-    m = G.shape[0]
     dtype = Q.dtype
-    w = jnp.zeros(n, dtype)
+    if not isinstance(G, _Rows):
+        G = _Rows(jnp.zeros(0, dtype), G)
+    m = G.m
 
     def residuals(w, s, z):
-        rd = Q @ w + c + G.T @ z
-        rp = G @ w + s - h
+        Qw, gz = Q @ w, G.rmatvec(z)
+        rd = Qw + c + gz
+        rp = G.matvec(w) + s - h
         mu = jnp.sum(s * z) / max(m, 1)
-        return rd, rp, mu
+        return rd, rp, mu, Qw, gz
 
-    def converged(w, s, z, tol=tol, mu_tol=tol, relative=True):
-        rd, rp, mu = residuals(w, s, z)
-        cn = 1.0 + jnp.maximum(jnp.max(jnp.abs(c), initial=0.0), jnp.max(jnp.abs(G.T @ z), initial=0.0))
+    def test(w, s, res, tol=tol, mu_tol=tol, relative=True):
+        rd, rp, mu, Qw, gz = res
+        cn = 1.0 + jnp.maximum(jnp.max(jnp.abs(c), initial=0.0), jnp.max(jnp.abs(gz), initial=0.0))
         # The status asks for the complementarity relative to the objective's magnitude (as
         # the residuals are to theirs): an absolute bound would ask, with large multipliers,
         # for slacks below what the Newton system resolves (z / s beyond 1e15 in float64),
         # and the iterations would stop, by rounding, just above or below it. The iterations
         # themselves go on to the absolute bound (or the first non-finite step).
-        mu_scale = jnp.maximum(1.0, jnp.abs(0.5 * w @ (Q @ w) + c @ w)) if relative else 1.0
+        mu_scale = jnp.maximum(1.0, jnp.abs(0.5 * w @ Qw + c @ w)) if relative else 1.0
         # Each row's primal residual against its own scale: a global one (1 + max |h|) lets a
         # row with a huge bound (a 5e4 N m effort limit) loosen the test of every other row.
         primal = jnp.all(jnp.abs(rp) <= tol * (1.0 + jnp.maximum(jnp.abs(h), s)))
         return primal & (jnp.max(jnp.abs(rd), initial=0.0) <= tol * cn) & (mu <= mu_tol * mu_scale)
+
+    def converged(w, s, z, tol=tol, mu_tol=tol, relative=True):
+        return test(w, s, residuals(w, s, z), tol, mu_tol, relative)
 
     def max_step(v, dv):
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
     def body(carry, _):
-        w, s, z, done = carry
-        rd, rp, mu = residuals(w, s, z)
+        w, s, z, done, best = carry
+        res = residuals(w, s, z)
+        rd, rp, mu = res[:3]
+        # the last iterate that passes the status test: pushing the complementarity further
+        # toward the freezing test can, near degenerate solutions, lose dual accuracy (the
+        # Newton system ill-conditioned as z / s grows), and the final iterate then fails
+        passes = test(w, s, res)
+        best = jax.tree_util.tree_map(lambda new, old: jnp.where(passes, new, old), (w, s, z, passes), best)
+        best = best[:3] + (best[3] | passes,)
         ratio = z / s
-        K = Q + (G.T * ratio) @ G
+        K = Q + G.gram(ratio)
         L = jnp.linalg.cholesky(K)
 
         def direction(rc):
-            dw = cho_solve((L, True), -rd + G.T @ ((rc - z * rp) / s))
-            ds = -rp - G @ dw
+            dw = cho_solve((L, True), -rd + G.rmatvec((rc - z * rp) / s))
+            ds = -rp - G.matvec(dw)
             dz = (-rc - z * ds) / s
             return dw, ds, dz
 
@@ -240,13 +294,13 @@ def _ipm(Q, c, G, h, tol):
         w, s, z = w + a * dw, s + a * ds, z + a * dz
         s, z = jnp.maximum(s, jnp.finfo(dtype).tiny), jnp.maximum(z, jnp.finfo(dtype).tiny)
         done = done | converged(w, s, z, 1e-3 * tol, 1e-5 * tol, relative=False)
-        return (w, s, z, done), None
+        return (w, s, z, done, best), None
 
     return body, converged
 
 
 @full_float32_matmuls
-def _forward(H, g, A, b, C, d, warm, iters, tol, nullspace=None):
+def _forward(H, g, A, b, C, d, warm, iters, tol, nullspace=None, reduced_bounds=False):
     dtype = jnp.result_type(H, g, A, b, C, d)
     H, g, A, b, C, d = (x.astype(dtype) for x in (H, g, A, b, C, d))
     n, p, m = g.shape[0], A.shape[0], C.shape[0]
@@ -297,27 +351,37 @@ def _forward(H, g, A, b, C, d, warm, iters, tol, nullspace=None):
 
     Q = 0.5 * (Q + Q.T)
     c = P.T @ (Hs @ x0 + gs)
-    G = Cs @ P
     h = ds - Cs @ x0
+    if reduced_bounds:  # the first 2r rows bound w: only their diagonal coefficients are kept
+        r = P.shape[1]
+        a = jnp.sum(Cs[:2 * r] * jnp.concatenate([P, P], 1).T, axis=1)
+        G = _Rows(a, Cs[2 * r:] @ P)
+    else:
+        G = _Rows(jnp.zeros(0, dtype), Cs @ P)
 
     # start point
     zw = warm.z.astype(dtype) * sigma * rC  # scaled multipliers
     use_warm = jnp.any(zw > 0) & jnp.all(jnp.isfinite(warm.x)) & jnp.all(jnp.isfinite(zw))
     theta = 1e-3
     # cold: (Q + G'G) w = -c + G'h, s = h - G w shifted, z = G w - h shifted
-    Lc = jnp.linalg.cholesky(Q + G.T @ G)
-    w_c = cho_solve((Lc, True), -c + G.T @ h)
-    r = h - G @ w_c
+    Lc = jnp.linalg.cholesky(Q + G.gram(jnp.ones(m, dtype)))
+    w_c = cho_solve((Lc, True), -c + G.rmatvec(h))
+    r = h - G.matvec(w_c)
     s_c = jnp.where(jnp.min(r) <= 0, r + 1.0 - jnp.min(r), r)
     zc = -r
     z_c = jnp.where(jnp.min(zc) <= 0, zc + 1.0 - jnp.min(zc), zc)
     w_init = jnp.where(use_warm, w_warm, w_c)
-    s_init = jnp.where(use_warm, jnp.maximum(h - G @ w_warm, theta), s_c)
+    s_init = jnp.where(use_warm, jnp.maximum(h - G.matvec(w_warm), theta), s_c)
     z_init = jnp.where(use_warm, jnp.maximum(zw, theta), z_c)
 
     body, conv = _ipm(Q, c, G, h, tol)
-    (w, s, z, _), _ = jax.lax.scan(body, (w_init, s_init, z_init, jnp.array(False)), None, length=iters)
+    no_best = (w_init, s_init, z_init, jnp.array(False))
+    (w, s, z, _, best), _ = jax.lax.scan(body, (w_init, s_init, z_init, jnp.array(False), no_best), None,
+                                         length=iters)
     done = conv(w, s, z)
+    fall_back = ~done & best[3]  # the final iterate fails the test, an earlier one passed it
+    w, s, z = (jnp.where(fall_back, b, v) for b, v in zip(best[:3], (w, s, z)))
+    done = done | fall_back
 
     # back to the original problem
     x = x0 + P @ w
@@ -327,7 +391,7 @@ def _forward(H, g, A, b, C, d, warm, iters, tol, nullspace=None):
     # certificate of infeasibility of the inequalities
     zn = z / jnp.maximum(jnp.max(z, initial=0.0), jnp.finfo(dtype).tiny)
     ctol = max(1e-6, 10 * tol)
-    cert = (jnp.max(jnp.abs(G.T @ zn), initial=0.0) <= ctol * jnp.maximum(1.0, jnp.sum(zn))) & \
+    cert = (jnp.max(jnp.abs(G.rmatvec(zn)), initial=0.0) <= ctol * jnp.maximum(1.0, jnp.sum(zn))) & \
         (jnp.dot(h, zn) < -ctol * jnp.maximum(1.0, jnp.sum(zn)))
     cert = cert & (m > 0)
     status = jnp.where(~finite, BAD_INPUT, jnp.where(~eq_ok | cert, INFEASIBLE, jnp.where(done, SOLVED, MAX_ITER)))
@@ -364,7 +428,7 @@ def _backward_solve(H, A, C, d, res, xbar):
 
 
 def solve_qp(H, g, A, b, C, d, warm: QPWarmStart | None = None, *, iters: int = 30, tol: float | None = None,
-             nullspace=None) -> QPResult:
+             nullspace=None, reduced_bounds: bool = False) -> QPResult:
     """Solve ``min 1/2 x'Hx + g'x  s.t.  A x = b,  C x <= d`` (see the module doc).
 
     H: (n, n) symmetric, positive definite on the null space of ``A``. g: (n,). A: (p, n),
@@ -378,6 +442,13 @@ def solve_qp(H, g, A, b, C, d, warm: QPWarmStart | None = None, *, iters: int = 
     ``r`` variables instead of ``n`` (:mod:`wbc_jax.control.qp_tsid` builds one from the
     constrained dynamics, ``r = n_joints``). Contradictory equalities are still detected
     from ``A x0 - b``; gradients still come from ``H, g, A, b, C, d`` (``x0``, ``Z`` get none).
+    reduced_bounds: static; with ``nullspace``, a promise that the first ``2 r`` rows of ``C``
+    bound the reduced variable one entry at a time: ``C_j Z`` and ``C_{r+j} Z`` are
+    multiples of ``e_j`` (``j < r``; e.g. the torque limits ``[T; -T]`` of
+    :mod:`wbc_jax.control.qp_tsid`, where ``T Z = I``). The iterations then keep only the
+    diagonal coefficients of those rows (elementwise products, a diagonal part of
+    ``G^T D G``: the cost of an iteration is that of the other rows). The returned
+    residuals are still computed from ``C`` itself, so a broken promise shows there.
     """
     H, g, A, b, C, d = (jnp.asarray(v) for v in (H, g, A, b, C, d))
     H, g, A, b, C, d = (v.astype(jnp.result_type(float)) if not jnp.issubdtype(v.dtype, jnp.floating) else v
@@ -393,21 +464,28 @@ def solve_qp(H, g, A, b, C, d, warm: QPWarmStart | None = None, *, iters: int = 
             raise ShapeError(f"solve_qp: nullspace must be (x0 ({g.shape[0]},), Z ({g.shape[0]}, r)), got "
                              f"{x0.shape}, {Z.shape}")
         nullspace = (x0, Z)
-    return _solve(H, g, A, b, C, d, QPWarmStart(*warm), nullspace, int(iters), tol)
+    reduced_bounds = bool(reduced_bounds)
+    if reduced_bounds:
+        if nullspace is None:
+            raise ValueError("solve_qp: reduced_bounds needs nullspace=(x0, Z): it bounds the reduced variable")
+        if C.shape[0] < 2 * nullspace[1].shape[1]:
+            raise ShapeError(f"solve_qp: reduced_bounds needs at least 2 r = {2 * nullspace[1].shape[1]} rows "
+                             f"of C, got {C.shape[0]}")
+    return _solve(H, g, A, b, C, d, QPWarmStart(*warm), nullspace, int(iters), tol, reduced_bounds)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(8, 9))
-def _solve(H, g, A, b, C, d, warm, nullspace, iters, tol):
-    return _forward(H, g, A, b, C, d, warm, iters, tol, nullspace)
+@partial(jax.custom_vjp, nondiff_argnums=(8, 9, 10))
+def _solve(H, g, A, b, C, d, warm, nullspace, iters, tol, reduced_bounds):
+    return _forward(H, g, A, b, C, d, warm, iters, tol, nullspace, reduced_bounds)
 
 
-def _solve_fwd(H, g, A, b, C, d, warm, nullspace, iters, tol):
-    res = _forward(H, g, A, b, C, d, warm, iters, tol, nullspace)
+def _solve_fwd(H, g, A, b, C, d, warm, nullspace, iters, tol, reduced_bounds):
+    res = _forward(H, g, A, b, C, d, warm, iters, tol, nullspace, reduced_bounds)
     return res, (H, A, C, d, res, warm, nullspace)
 
 
 @full_float32_matmuls
-def _solve_bwd(iters, tol, saved, cot):
+def _solve_bwd(iters, tol, reduced_bounds, saved, cot):
     H, A, C, d, res, warm, nullspace = saved
     dtype = res.x.dtype
     H = jnp.where(jnp.isfinite(H), H, 0.0).astype(dtype)

@@ -67,7 +67,9 @@ Solving: :func:`solve_qp_tsid` passes :func:`wbc_jax.control.qp.solve_qp` a basi
 null space of the equalities built from the constrained dynamics parametrized by the joint
 torques (``x = x0 + Z tau``: Cholesky factorizations of ``M`` and of the contact Schur
 complement ``D Jc M^-1 Jc^T D + (I - D)``), so the interior-point iterations work on ``n``
-variables (32 for the iCub) instead of ``nx``.
+variables (32 for the iCub) instead of ``nx``; since ``T Z = I`` (``T`` the torque rows of
+eq. 8b), the torque limits are bounds on those variables (``reduced_bounds``), which cost
+the iterations ``O(n)`` instead of ``O(n^2)`` per row.
 
 Safe fallback: when the QP is not solved (``status`` of :mod:`wbc_jax.control.qp`: bad
 input, infeasible, or iteration limit with a constraint row violated by more than ``10 tol``
@@ -252,7 +254,9 @@ def _rows_accurate(prob: QPTSIDProblem, x, rel):
 def solve_qp_tsid(prob: QPTSIDProblem, nv: int, warm=None, iters: int = 30) -> QPTSIDResult:
     """Solve a :class:`QPTSIDProblem` and apply the fallback of the module doc."""
     ns = None if prob.Z is None else (prob.x0, prob.Z)
-    res = QP.solve_qp(prob.H, prob.g, prob.A, prob.b, prob.C, prob.d, warm, iters=iters, nullspace=ns)
+    # the first 2 n rows of C are the torque limits [T; -T], and T Z = I: bounds on tau itself
+    res = QP.solve_qp(prob.H, prob.g, prob.A, prob.b, prob.C, prob.d, warm, iters=iters, nullspace=ns,
+                      reduced_bounds=ns is not None)
     clean = lambda a: jnp.where(jnp.isfinite(a), a, 0.0)  # noqa: E731
     x = res.x
     used = res.ok | ((res.status == QP.MAX_ITER) & _rows_accurate(prob, x, 10 * QP.default_tol(x.dtype)))
