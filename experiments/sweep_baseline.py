@@ -15,7 +15,10 @@ the motor model (eq. 3 with the true coefficients) is a second jitted function c
 every ``mj_step``. Compilation is timed apart (a warm-up call).
 
 Reports robot-seconds per wall-second (``R x duration / wall time``), prints a line and writes
-JSON (with the device and the jax and mujoco versions).
+JSON (with the device and the jax and mujoco versions). Each rollout also reports the
+constraint-solver iterations MuJoCo needed per plant step (mean, median, 99th percentile,
+max, and the model's limit): a batched MJX step iterates until its slowest rollout has
+converged, so the tail of this distribution is what a batch pays.
 """
 
 from __future__ import annotations
@@ -88,6 +91,10 @@ def run_baseline(d, table, n_rollouts, log=print):
             key = jax.random.fold_in(jax.random.PRNGKey(d["seed"]), int(table["index"][r]))
             m = _copy_model(base["plant"].mj_model)
             m.geom_friction[:, 0] = float(table["friction"][r])
+            if d.get("solver_iterations"):  # the design's plant solver limits, as in the batched loop
+                m.opt.iterations = int(d["solver_iterations"])
+            if d.get("solver_ls_iterations"):
+                m.opt.ls_iterations = int(d["solver_ls_iterations"])
             if base["table_geom"] >= 0:
                 m.geom_pos[base["table_geom"], 2] += float(table["table_height"][r])
             data = mujoco.MjData(m)
@@ -141,6 +148,7 @@ def run_baseline(d, table, n_rollouts, log=print):
                     jax.block_until_ready(plant_fn(jnp.zeros(robot.n_joints, dt), jnp.zeros(robot.nv, dt)))
                 compile_s = time.perf_counter() - t0
             t0 = time.perf_counter()
+            niter = []  # constraint-solver iterations of every plant step
             c = prep_fn(p, key)
             for k in range(cfg.n_control):
                 cmd, fsm_state, q_hold, act_carry = ctrl_fn(c, data.qpos, data.qvel, sense(), skin_flags(), k,
@@ -156,11 +164,16 @@ def run_baseline(d, table, n_rollouts, log=print):
                     else:
                         data.ctrl[:] = np.asarray(plant_fn(cmd, data.qvel))
                     mujoco.mj_step(m, data)
+                    niter.append(int(data.solver_niter[0]))
                 h = float(data.qpos[2])
                 h0 = h if h0 is None else h0
                 fell = fell or h < h0 - 0.1
             wall += time.perf_counter() - t0
-            results.append(dict(fell=bool(fell), final_base_height=float(data.qpos[2])))
+            ni = np.asarray(niter)
+            results.append(dict(fell=bool(fell), final_base_height=float(data.qpos[2]),
+                                solver_iterations=dict(mean=float(ni.mean()), p50=float(np.median(ni)),
+                                                       p99=float(np.percentile(ni, 99)), max=int(ni.max()),
+                                                       limit=int(m.opt.iterations))))
     out = dict(n_rollouts=n_rollouts, duration_s=d["duration"], wall_s=wall, compile_s=compile_s,
                robot_seconds_per_wall_second=n_rollouts * d["duration"] / wall,
                control_period_wall_ms=1e3 * wall / (n_rollouts * cfg.n_control), device=cpu.device_kind,
@@ -169,6 +182,10 @@ def run_baseline(d, table, n_rollouts, log=print):
     log(f"MuJoCo C Python loop: {n_rollouts} rollouts x {d['duration']} s in {wall:.1f} s -> "
         f"{out['robot_seconds_per_wall_second']:.3f} robot-s/wall-s ({out['control_period_wall_ms']:.2f} ms per "
         f"control period of {1e3 * cfg.control_dt:.0f} ms)")
+    its = [r["solver_iterations"] for r in results]
+    log("constraint-solver iterations per plant step: mean " + ", ".join(f"{i['mean']:.2f}" for i in its)
+        + "; p99 " + ", ".join(f"{i['p99']:.0f}" for i in its) + "; max " + ", ".join(str(i["max"]) for i in its)
+        + f" (limit {its[0]['limit'] if its else '-'})")
     return out
 
 

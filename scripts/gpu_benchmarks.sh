@@ -7,7 +7,8 @@
 # Per-step knobs: DYN_S DYN_BATCHES DYN_ARGS (default "--profile 8192 --ablations 8192"; empty skips both),
 # CLOSED_S CLOSED_BATCHES CLOSED_DUR (simulated s, default 2.0) CLOSED_ARGS (e.g. --float32),
 # LOOPC_S LOOPC_BATCHES LOOPC_CASES (default plant_step,control_step,pinv: the svd_* cases of the
-# sizes above 32 take about 50 s each at batch 4096), STUDY_S SIZE DUR CHUNK, TUNE_S.
+# sizes above 32 take about 50 s each at batch 4096), STUDY_S SIZE DUR CHUNK, TUNE_S, DESIGN (probe and study;
+# default "default", e.g. experiments/designs/default_fast_plant.json).
 set -u
 OUT=${OUT:-results/gpu}; mkdir -p "$OUT"
 STEPS=${STEPS:-"dyn qp ident loopc closed probe"}
@@ -34,8 +35,8 @@ loopc) step loopc ${LOOPC_S:-120} python3 -m experiments.loop_components_benchma
 qp) step qp 140 python3 -m experiments.qp_benchmark --robot $R --batch 1 16 256 1024 4096 --float32 --ablate-iters 1 10 --ablate-bounds --out $OUT/qp_benchmark_h100.json ;;
 acc) step acc 120 python3 -m experiments.qp_float32_accuracy --robot $R --batch 4096 --chunk 4096 --out $OUT/qp_float32_accuracy_h100.json ;;
 closed) step closed ${CLOSED_S:-150} python3 -m experiments.closed_loop_benchmark --robot $R --batches ${CLOSED_BATCHES:-1,4096} --duration ${CLOSED_DUR:-2.0} ${CLOSED_ARGS:-} --out $OUT/closed_loop_h100.json ;;
-probe) step probe 300 python3 -m experiments.sweep --design default --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R --out $OUT/sweep_probe ;;
-study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design default --size ${SIZE:-4096} --duration ${DUR:-4} --chunk ${CHUNK:-2048} --baseline-rollouts 2 --cpu-rollouts 8 --robot $R --out $OUT/sweep_study ;;
+probe) step probe 300 python3 -m experiments.sweep --design ${DESIGN:-default} --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R --out $OUT/sweep_probe ;;
+study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --chunk ${CHUNK:-2048} --baseline-rollouts 2 --cpu-rollouts 8 --robot $R --out $OUT/sweep_study ;;
 tune) step tune ${TUNE_S:-300} python3 -m experiments.tune --robot $R --duration 1.5 --batch 8 --heldout 16 --steps 30 --out $OUT/tune ;;
 esac
 done

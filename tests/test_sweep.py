@@ -81,6 +81,15 @@ def test_default_design_and_grid_counts():
     assert t["friction"].shape == (5,) and np.all((t["friction"] >= 0.5) & (t["friction"] <= 1.0))
 
 
+def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solver():
+    path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_fast_plant.json"
+    fast, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
+    assert (fast["solver_iterations"], fast["solver_ls_iterations"]) == (4, 8)
+    assert (default["solver_iterations"], default["solver_ls_iterations"]) == (0, 0)
+    same = {k for k in default if k not in ("name", "solver_iterations", "solver_ls_iterations")}
+    assert {k: fast[k] for k in same} == {k: default[k] for k in same}
+
+
 @pytest.mark.parametrize("design, size, error, match", [
     ({"parameters": {"mass_eror": [0.1]}}, 1, UnknownNameError, "mass_eror"),
     ({"parameters": {}}, 4, DesignError, "varies no parameter"),

@@ -228,7 +228,6 @@ class _Rows(NamedTuple):
 def _ipm(Q, c, G, h, tol):
     """Mehrotra predictor-corrector for min 1/2 w'Qw + c'w s.t. G w + s = h, s >= 0
     (``G`` a dense (m, n) matrix or :class:`_Rows`)."""
-    n = Q.shape[0]
     dtype = Q.dtype
     if not isinstance(G, _Rows):
         G = _Rows(jnp.zeros(0, dtype), G)
@@ -410,7 +409,7 @@ def _forward(H, g, A, b, C, d, warm, iters, tol, nullspace=None, reduced_bounds=
 def _backward_solve(H, A, C, d, res, xbar):
     n, p, m = H.shape[0], A.shape[0], C.shape[0]
     dtype = H.dtype
-    x, y, z = res.x, res.y, res.z
+    x, z = res.x, res.z
     on = jnp.isfinite(d)
     slack = jnp.where(on, jnp.where(on, d, 0.0) - C @ x, jnp.inf)
     act = on & (z > slack) & (z > 0)
