@@ -270,7 +270,6 @@ def _ipm(Q, c, G, h, tol):
         # Newton system ill-conditioned as z / s grows), and the final iterate then fails
         passes = test(w, s, res)
         best = jax.tree_util.tree_map(lambda new, old: jnp.where(passes, new, old), (w, s, z, passes), best)
-        best = best[:3] + (best[3] | passes,)
         ratio = z / s
         K = Q + G.gram(ratio)
         L = jnp.linalg.cholesky(K)
