@@ -177,7 +177,7 @@ def qp_weights_from_args(args):
     if iters is not None:
         if getattr(args, "controller", "analytic") != "qp":
             raise ValueError(f"--qp-iters sets the QP controller's iterations: it needs --controller qp, got {iters}")
-        with_qp_iters(None, iters)
+        check_qp_iters(iters)
     names = [f.name for f in dataclasses.fields(QPTSIDWeights)]
     out = {}
     for item in items:
@@ -199,17 +199,21 @@ def qp_weights_from_args(args):
     return out
 
 
+def check_qp_iters(iters):
+    """``ValueError`` naming ``--qp-iters`` for a value below 1 (``None``: the loop's default)."""
+    if iters is not None and iters < 1:
+        raise ValueError(f"--qp-iters must be a positive number of iterations, got {iters}")
+
+
 def with_qp_iters(e, iters):
     """``e`` (a :func:`setup` dict) with ``iters`` interior-point iterations per control step in
-    its loop configuration (``e`` itself for ``None``); ``ValueError`` naming ``--qp-iters``
-    below 1 (checked before ``e`` is used, so ``with_qp_iters(None, n)`` only validates)."""
+    its loop configuration (``e`` itself for ``None``); checked by :func:`check_qp_iters`."""
     import dataclasses
 
+    check_qp_iters(iters)
     if iters is None:
         return e
-    if iters < 1:
-        raise ValueError(f"--qp-iters must be a positive number of iterations, got {iters}")
-    return None if e is None else dict(e, cfg=dataclasses.replace(e["cfg"], qp_iters=int(iters)))
+    return dict(e, cfg=dataclasses.replace(e["cfg"], qp_iters=int(iters)))
 
 
 def apply_qp_weights(e, args):

@@ -113,10 +113,10 @@ def main(argv=None):
     ap.add_argument("--qp-iters", type=int, default=None,
                     help="interior-point iterations of the QP controller per control step (default: the loop's 25)")
     args = ap.parse_args(argv)
-    from experiments.double_support import with_qp_iters
+    from experiments.double_support import check_qp_iters
 
     try:
-        with_qp_iters(None, args.qp_iters)
+        check_qp_iters(args.qp_iters)
     except ValueError as e:
         ap.error(str(e))
     jax.config.update("jax_enable_x64", True)
