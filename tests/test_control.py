@@ -22,7 +22,7 @@ from wbc_jax import dynamics as D
 from wbc_jax.control import (S1, S2, S3, S4, S5, ControlError, MomentumGains, active_tasks, centroidal_wrench_map,
                              check_task_set, com_sinusoid, contact_mask, distribute_forces, foot_contact_frames,
                              fsm_step, momentum_rate_reference, prioritized_tsid, wrenches_to_world)
-from wbc_jax.control.tsid import SMALL_SVD, default_rcond, householder_qr, pinv, thin_svd_by_qr
+from wbc_jax.control.tsid import SMALL_SVD, default_rcond, householder_qr, pinv, pinv_from_svd, thin_svd_by_qr
 from wbc_jax.errors import ShapeError, UnknownNameError
 
 FEET = ("r_sole_contact", "l_sole_contact")  # eq. 14 order: right foot, left foot
@@ -504,9 +504,7 @@ pinv_jit = jax.jit(pinv)
 @jax.jit
 def pinv_by_qr(a, cutoff):
     """The pseudo-inverse the GPU computes for a matrix with a side above SMALL_SVD."""
-    u, s, vh = thin_svd_by_qr(a)
-    keep = s > cutoff
-    return (vh.T * jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)) @ u.T
+    return pinv_from_svd(*thin_svd_by_qr(a), cutoff)
 
 
 @pytest.mark.parametrize("shape, rank", [((18, 50), 18), ((50, 18), 18), ((32, 62), 20), ((62, 40), 25),

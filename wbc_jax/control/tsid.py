@@ -142,7 +142,12 @@ def pinv(a, cutoff):
     above :data:`SMALL_SVD` is reduced by a Householder QR before its SVD
     (:func:`thin_svd_by_qr`), which keeps a vmapped controller batched on the GPU.
     """
-    u, s, vh = _thin_svd(a)
+    return pinv_from_svd(*_thin_svd(a), cutoff)
+
+
+def pinv_from_svd(u, s, vh, cutoff):
+    """The pseudo-inverse ``V diag(1/s) U^T`` of a thin SVD, singular values not above
+    ``cutoff`` discarded (what :func:`pinv` returns from its SVD)."""
     keep = s > cutoff
     s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
     return (vh.T * s_inv) @ u.T
