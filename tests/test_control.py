@@ -22,7 +22,8 @@ from wbc_jax import dynamics as D
 from wbc_jax.control import (S1, S2, S3, S4, S5, ControlError, MomentumGains, active_tasks, centroidal_wrench_map,
                              check_task_set, com_sinusoid, contact_mask, distribute_forces, foot_contact_frames,
                              fsm_step, momentum_rate_reference, prioritized_tsid, wrenches_to_world)
-from wbc_jax.control.tsid import SMALL_SVD, default_rcond, householder_qr, pinv, pinv_from_svd, thin_svd_by_qr
+from wbc_jax.control.tsid import (SMALL_SVD, default_rcond, default_rtol, householder_qr, pinv, pinv_and_projector,
+                                  pinv_from_svd, thin_svd_by_qr)
 from wbc_jax.errors import ShapeError, UnknownNameError
 
 FEET = ("r_sole_contact", "l_sole_contact")  # eq. 14 order: right foot, left foot
@@ -548,6 +549,59 @@ def test_householder_qr():
     assert_rel(Ry, Rn * sign[:, None], 1e-12)
     with pytest.raises(ShapeError, match="at least as many rows"):
         householder_qr(x.T)
+
+
+def test_null_space_projector_is_a_projector_to_rounding_level_in_float32():
+    """The TSID recursion's projectors ``a^+ a`` come from the SVD's kept right singular vectors
+    (:func:`pinv_and_projector`). In float32, for matrices as ill-conditioned as the iCub's
+    contact constraints (condition number about 800) and beyond, ``I - a^+ a`` annihilates the
+    rows of ``a`` and is idempotent to a few eps whatever the conditioning (the product
+    ``a^+ a`` grows a cond x eps error, which the next level inverts); the pseudo-inverse is
+    :func:`pinv`'s; the derivative matches finite differences."""
+    rng = np.random.default_rng(5)
+    eps = float(np.finfo(np.float32).eps)
+    f, g = jax.jit(pinv_and_projector), jax.jit(pinv)
+    for cond, rank in ((1e2, 18), (1e3, 18), (1e4, 18), (1e3, 12)):
+        u, _ = np.linalg.qr(rng.normal(size=(18, 18)))
+        v, _ = np.linalg.qr(rng.normal(size=(50, 18)))
+        s = np.geomspace(30.0, 30.0 / cond, 18)
+        s[rank:] = 0.0
+        a32 = jnp.asarray((u * s) @ v.T, jnp.float32)
+        a = np.asarray(a32, np.float64)
+        cut = jnp.float32(default_rcond(jnp.float32) * np.linalg.norm(a))
+        p, proj = f(a32, cut)
+        assert p.dtype == proj.dtype == jnp.float32
+        P = np.asarray(proj, np.float64)
+        null = np.eye(50) - P
+        assert np.abs(null @ null - null).max() < 8 * eps, cond
+        assert np.abs(a @ null).max() < 8 * eps * s[0], cond
+        ref = np.linalg.pinv(a, rcond=float(cut) / s[0]) @ a  # float64 projector of the same matrix
+        assert np.abs(P - ref).max() < 2 * cond * eps, cond
+        np.testing.assert_array_equal(np.asarray(p), np.asarray(g(a32, cut)))
+    a = rng.normal(size=(8, 20))
+    check_grads(lambda x: pinv_and_projector(x, 1e-9), (a,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+
+
+def test_float32_tsid_meets_its_hard_constraints_at_icub_states(icub, icub_states):
+    """The float32 controller (what the GPU sweeps run) passes its own residual test at the
+    iCub states and agrees with the float64 solution to float32 accuracy."""
+    rng = np.random.default_rng(12)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    for i, (s, q) in enumerate(icub_states):
+        active = (True, True) if i < 2 else ((True, False) if i == 2 else (False, True))
+        inp = default_inputs(q, rng, active)
+        out = controller(q, **inp)
+        nj = icub.n_joints
+        Jq = np.hstack([np.zeros((nj, 6)), np.eye(nj)])
+        args = [q["M"], q["h"], q["Jc"], q["Jdn"], out["f_star"]]
+        r64 = prioritized_tsid(*args, [(Jq, inp["qdd_star"])], inp["active"], nj)
+        r32 = prioritized_tsid(*map(f32, args), [(f32(Jq), f32(inp["qdd_star"]))], inp["active"], nj)
+        assert bool(r64.ok) and bool(r32.ok), i
+        assert r32.tau.dtype == jnp.float32
+        tol = default_rtol(jnp.float32)
+        for a, b in ((r32.tau, r64.tau), (r32.nudot, r64.nudot), (r32.f, r64.f)):
+            b = np.asarray(b)
+            assert np.abs(np.asarray(a, np.float64) - b).max() <= tol * (1.0 + np.abs(b).max()), i
 
 
 def _decompositions(jaxpr, platform, found):

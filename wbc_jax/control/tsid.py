@@ -153,15 +153,49 @@ def pinv_from_svd(u, s, vh, cutoff):
     return (vh.T * s_inv) @ u.T
 
 
+def _pinv_tangent(a, p, pa, a_dot):
+    """Golub-Pereyra derivative of ``p = a^+`` along ``a_dot``, given ``pa = a^+ a``."""
+    ap = a @ p
+    return (-p @ a_dot @ p + (p @ p.T) @ a_dot.T @ (jnp.eye(a.shape[0], dtype=a.dtype) - ap)
+            + (jnp.eye(a.shape[1], dtype=a.dtype) - pa) @ a_dot.T @ (p.T @ p))
+
+
 @pinv.defjvp
 def _pinv_jvp(primals, tangents):
     a, cutoff = primals
     a_dot, _ = tangents
     p = pinv(a, cutoff)
-    pa, ap = p @ a, a @ p
-    p_dot = (-p @ a_dot @ p + (p @ p.T) @ a_dot.T @ (jnp.eye(a.shape[0], dtype=a.dtype) - ap)
-             + (jnp.eye(a.shape[1], dtype=a.dtype) - pa) @ a_dot.T @ (p.T @ p))
-    return p, p_dot
+    return p, _pinv_tangent(a, p, p @ a, a_dot)
+
+
+@jax.custom_jvp
+def pinv_and_projector(a, cutoff):
+    """``(a^+, a^+ a)``: the pseudo-inverse of :func:`pinv` and the orthogonal projector onto
+    the row space of ``a`` (n, n), both from one SVD.
+
+    The projector is formed as ``V_k V_k^T`` from the kept right singular vectors, not as the
+    product ``a^+ a``: the product carries the rounding error of ``a^+`` times the condition
+    number of ``a`` (about ``1e-3`` in float32 for the iCub's contact constraints, whose
+    condition number is near 800), and a null-space projector ``I - a^+ a`` that far from
+    idempotent hands spurious directions of that size to the next priority level, which then
+    inverts them (the GPU's batched products round differently from the CPU's and made 10 %
+    of float32 control steps fail their residual test). ``V_k V_k^T`` is a projector to
+    rounding level whatever the conditioning. Derivative: that of ``a^+`` (Golub-Pereyra) and
+    ``d(a^+ a) = d(a^+) a + a^+ da``, valid where the rank is locally constant.
+    """
+    u, s, vh = _thin_svd(a)
+    keep = s > cutoff
+    vk = vh * keep[:, None].astype(vh.dtype)
+    return pinv_from_svd(u, s, vh, cutoff), vk.T @ vk
+
+
+@pinv_and_projector.defjvp
+def _pinv_and_projector_jvp(primals, tangents):
+    a, cutoff = primals
+    a_dot, _ = tangents
+    p, proj = pinv_and_projector(a, cutoff)
+    p_dot = _pinv_tangent(a, p, proj, a_dot)
+    return (p, proj), (p_dot, p_dot @ a + p @ a_dot)
 
 
 def _fro(a):
@@ -213,7 +247,10 @@ def prioritized_tsid(M, h, Jc, Jc_dot_nu, f_star, tasks: Sequence, contact_activ
 
     Algorithm (null-space projection with pseudo-inverses, Siciliano-Slotine recursion):
     ``x = A_0^+ b_0``, ``N = I - A_0^+ A_0``; then for each level ``(A, b)``:
-    ``P = A N``, ``x <- x + P^+ (b - A x)``, ``N <- N - P^+ P``. Every ``^+`` is an SVD
+    ``P = A N``, ``x <- x + P^+ (b - A x)``, ``N <- N - P^+ P``, each projector ``A^+ A``
+    formed from its SVD's kept right singular vectors (:func:`pinv_and_projector`), so that
+    ``N`` stays a projector to rounding level however ill-conditioned the levels above are.
+    Every ``^+`` is an SVD
     pseudo-inverse (:func:`pinv`) discarding the singular values below ``rcond`` times the
     Frobenius norm of the level's *unprojected* matrix ``A``: the directions of a task that
     higher priorities already fix (e.g. a CoM task below the force task: the CoM acceleration
@@ -314,17 +351,19 @@ def prioritized_tsid(M, h, Jc, Jc_dot_nu, f_star, tasks: Sequence, contact_activ
     eye = jnp.eye(nx, dtype=dtype)
     if rows:
         A0, b0 = jnp.concatenate(rows, 0), jnp.concatenate(rhss, 0)
-        A0p = pinv(A0, jax.lax.stop_gradient(rcond * _fro(A0)))
+        A0p, R0 = pinv_and_projector(A0, jax.lax.stop_gradient(rcond * _fro(A0)))
         x = A0p @ b0
-        N = eye - A0p @ A0
+        N = eye - R0
     else:
         x, N = jnp.zeros(nx, dtype), eye
     for i, (A, b) in enumerate(levels):
         P = A @ N
-        Pp = pinv(P, jax.lax.stop_gradient(rcond * _fro(A)))
-        x = x + Pp @ (b - A @ x)
         if i + 1 < len(levels):
-            N = N - Pp @ P
+            Pp, RP = pinv_and_projector(P, jax.lax.stop_gradient(rcond * _fro(A)))
+            N = N - RP
+        else:
+            Pp = pinv(P, jax.lax.stop_gradient(rcond * _fro(A)))
+        x = x + Pp @ (b - A @ x)
 
     nudot, f = x[:nv], d * x[nv:]
     if rows:
