@@ -360,8 +360,12 @@ class MetricsReducer:
         com = jnp.sqrt(a["com_sq"] / n_win)
         fell = ~jnp.isnan(a["fall_time"])
         margin = jnp.min(a["margin"])
-        tsid_frac = a["tsid"] / jnp.maximum(a["k"], 1).astype(self.dtype)
-        return dict(success=(~fell) & (margin > 0) & (tsid_frac >= 1.0) & (a["at_limit"] == 0), fell=fell,
+        # counts, not the quotient: a GPU divides by multiplying with a rounded reciprocal, and
+        # 150 / 150 came out as 0.99999994 there, which made every rollout a failure
+        k = jnp.maximum(a["k"], 1).astype(self.dtype)
+        tsid_all = a["tsid"] >= k
+        tsid_frac = jnp.where(tsid_all, jnp.asarray(1.0, self.dtype), a["tsid"] / k)
+        return dict(success=(~fell) & (margin > 0) & tsid_all & (a["at_limit"] == 0), fell=fell,
                     fall_time_s=a["fall_time"],
                     com_rms_error_m=jnp.linalg.norm(com), com_rms_error_x_m=com[0], com_rms_error_y_m=com[1],
                     com_rms_error_z_m=com[2], min_cop_margin_l_m=a["margin"][0], min_cop_margin_r_m=a["margin"][1],

@@ -318,6 +318,41 @@ def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "sweep").rglob("*")) == before  # read, not recomputed
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_success_counts_tsid_steps_without_a_quotient(dtype):
+    """A rollout succeeds only if every TSID step passed: the reducer compares the count of good
+    steps with the count of steps (a quotient compared with 1.0 failed on the GPU, where
+    150 / 150 is computed as 150 x rounded(1/150) = 0.99999994), and reports the fraction as
+    exactly 1.0 then; one failed step makes the rollout fail, with the fraction (T - 1) / T."""
+    from experiments.closed_loop import LoopConfig
+    from experiments.sweep_loop import MetricsReducer
+
+    cfg = LoopConfig(duration=1.5, settle=0.1)
+    square = jnp.asarray([[-0.05, -0.03], [0.05, -0.03], [0.05, 0.03], [-0.05, 0.03]], dtype)
+    red = MetricsReducer((square, square), cfg, jnp.asarray(1.0, dtype), jnp.full(3, 10.0, dtype), None,
+                         jnp.asarray(2.0, dtype), dtype, jnp.asarray([[-1.0, 1.0]] * 3, dtype))
+    T = 150
+    update = jax.jit(red.update)
+
+    def run(bad_step):
+        acc = red.init()
+        for k in range(T):
+            log = dict(t=jnp.asarray(k * cfg.control_dt, dtype), base_height=jnp.asarray(0.6, dtype),
+                       com=jnp.zeros(3, dtype), com_des=jnp.zeros(3, dtype),
+                       foot_wrench_world=jnp.asarray([[0.0, 0.0, 160.0, 0.0, 0.0, 0.0]] * 2, dtype),
+                       sole_pos=jnp.zeros((2, 3), dtype), sole_rot=jnp.tile(jnp.eye(3, dtype=dtype).reshape(1, 9), (2, 1)),
+                       tau=jnp.zeros(3, dtype), tau_applied=jnp.zeros(3, dtype), tsid_ok=jnp.asarray(k != bad_step),
+                       q=jnp.zeros(3, dtype), q_des=jnp.zeros(3, dtype), skin=jnp.zeros(2, bool),
+                       arm_wrench_world=jnp.zeros((2, 6), dtype))
+            acc = update(acc, log)
+        return red.finalize(acc)
+
+    good, bad = run(-1), run(70)
+    assert bool(good["success"]) and float(good["tsid_ok_fraction"]) == 1.0
+    assert not bool(bad["success"])
+    assert float(bad["tsid_ok_fraction"]) == pytest.approx((T - 1) / T, rel=1e-6)
+
+
 @pytest.mark.parametrize("arms", [False, True])
 def test_reducer_windows_follow_the_experiments(arms):
     """The in-loop reductions over synthetic logs: CoM and posture errors over 3 reference periods
