@@ -2,7 +2,7 @@
 
     python -m experiments.qp_benchmark [--robot NAME_OR_MJCF] [--batch 1 16 256 4096] [--iters 30]
                                        [--float32] [--repeats 20] [--ablate-iters 1 10] [--ablate-bounds]
-                                       [--out results/qp_benchmark.json]
+                                       [--warm-iters 4 8 12] [--out results/qp_benchmark.json]
 
 Problems: the two-foot QP-TSID of :mod:`wbc_jax.control.qp_tsid` (``nx = nv + 12``
 variables, ``nv - n + 12`` equalities, ``2 n + 34`` inequalities: 50, 18, 98 for the
@@ -27,8 +27,14 @@ instead of ``--iters`` (same problems): the difference splits the solve into its
 ``--ablate-bounds`` does it again with the torque limits as ``2 n`` dense rows of the
 reduced problem (``reduced_bounds=False``, the solver before bounds were told apart).
 
+``--warm-iters K ...`` times, at the largest batch, what the closed loop pays per control step
+once running: the problems of the states one control period (10 ms) later (positions advanced
+by the velocities), each warm-started from the ``--iters`` solution of its state, solved with
+``K`` iterations; with the solved fraction for each ``K``.
+
 Printed as a table (microseconds per call and per robot); ``--out`` gets the JSON with the
-device, jax version, dtype, sizes and every number. Solved fraction per batch is reported.
+device, jax version, dtype, sizes and every number, rewritten after every measurement (a run
+stopped by a time limit keeps what it measured). Solved fraction per batch is reported.
 """
 
 from __future__ import annotations
@@ -124,8 +130,14 @@ def main(argv=None):
                     help="iteration counts to time the solve with at the largest batch")
     ap.add_argument("--ablate-bounds", action="store_true",
                     help="repeat the iteration ablation with the torque limits as dense rows")
+    ap.add_argument("--warm-iters", type=int, nargs="*", default=[],
+                    help="iteration counts for warm-started solves one control period later, at the largest batch")
     ap.add_argument("--out", default="results/qp_benchmark.json")
     args = ap.parse_args(argv)
+    for name in ("ablate_iters", "warm_iters"):
+        bad = [k for k in getattr(args, name) if k < 1]
+        if bad or args.iters < 1:
+            ap.error(f"--{name.replace('_', '-')} and --iters take iteration counts >= 1, got {bad or args.iters}")
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
@@ -152,7 +164,15 @@ def main(argv=None):
 
     build_b, solve_b, step_b = jax.jit(jax.vmap(build)), jax.jit(jax.vmap(solve)), jax.jit(jax.vmap(step))
     solve_1, step_1 = jax.jit(solve), jax.jit(step)
-    rows = []
+    rows, ablation, warm_rows, single = [], [], [], None
+
+    def report():
+        out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
+                   rows=rows, iteration_ablation=ablation, warm_started=warm_rows,
+                   device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform, jax=jax.__version__)
+        write_report(args.out, out)
+        return out
+
     print(f"robot {robot.name}: nv = {nv}, n = {n}; QP n = {sizes['n']}, p = {sizes['p']}, m = {sizes['m']}; "
           f"{args.iters} iterations; {jnp.dtype(dtype)}; device {jax.devices()[0].device_kind}; jax {jax.__version__}")
     # batch 1 without vmap (what one robot's control loop pays)
@@ -162,6 +182,7 @@ def main(argv=None):
     t_step1 = _median_time(step_1, (s1,), args.repeats * 5)
     single = dict(solve_us=1e6 * t_solve1, step_us=1e6 * t_step1, status=int(solve_1(p1)[1]))
     print(f"batch 1 (no vmap): solve {single['solve_us']:.1f} us, whole step {single['step_us']:.1f} us")
+    report()
     print(f"{'batch':>6} {'solve us/call':>14} {'solve us/robot':>15} {'step us/call':>13} {'step us/robot':>14} "
           f"{'solved':>7}")
     for B in args.batch:
@@ -176,10 +197,10 @@ def main(argv=None):
                    step_us_per_call=1e6 * t_step, step_us_per_robot=1e6 * t_step / B, solved_fraction=solved,
                    status_counts=counts)
         rows.append(row)
+        report()
         print(f"{B:>6} {row['solve_us_per_call']:>14.1f} {row['solve_us_per_robot']:>15.3f} "
               f"{row['step_us_per_call']:>13.1f} {row['step_us_per_robot']:>14.3f} {solved:>7.3f}  "
               + " ".join(f"{k} {v}" for k, v in counts.items() if v))
-    ablation = []
     if args.ablate_iters:
         B = max(args.batch)
         p = build_b(states(B, seed=B))
@@ -190,7 +211,8 @@ def main(argv=None):
                     q.H, q.g, q.A, q.b, q.C, q.d, iters=k, nullspace=(q.x0, q.Z), reduced_bounds=b).x))
                 part.append(dict(batch=B, iters=k, reduced_bounds=bounds,
                                  solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats)))
-            ablation += part
+                ablation.append(part[-1])
+                report()
             if len(part) > 1:
                 (k0, t0), (k1, t1) = [(a["iters"], a["solve_us_per_call"]) for a in (part[0], part[-1])]
                 per_iter = (t1 - t0) / (k1 - k0)
@@ -198,10 +220,26 @@ def main(argv=None):
                       + ", ".join(f"{a['iters']} iterations {a['solve_us_per_call']:.1f} us" for a in part)
                       + f"; per iteration {per_iter:.1f} us per call ({per_iter / B:.4f} us per robot), "
                       f"fixed part {t0 - k0 * per_iter:.1f} us per call")
-    out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
-               rows=rows, iteration_ablation=ablation, device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
-               jax=jax.__version__)
-    write_report(args.out, out)
+    if args.warm_iters:
+        B = max(args.batch)
+        st = states(B, seed=B)
+        dt = 0.01  # one control period later
+        st2 = st.replace(joint_positions=st.joint_positions + dt * st.joint_velocities,
+                         base_position=st.base_position + dt * st.base_velocity[:, :3])
+        p_now, p_next = build_b(st), build_b(st2)
+        warm = jax.jit(jax.vmap(lambda q: QP.solve_qp(q.H, q.g, q.A, q.b, q.C, q.d, iters=args.iters,
+                                                       nullspace=(q.x0, q.Z), reduced_bounds=True).warm))(p_now)
+        for k in args.warm_iters:
+            solve_w = jax.jit(jax.vmap(lambda q, w, k=k: QP.solve_qp(
+                q.H, q.g, q.A, q.b, q.C, q.d, w, iters=k, nullspace=(q.x0, q.Z), reduced_bounds=True).status))
+            t = _median_time(solve_w, (p_next, warm), args.repeats)
+            status = np.asarray(solve_w(p_next, warm))
+            warm_rows.append(dict(batch=B, iters=k, solve_us_per_call=1e6 * t, solve_us_per_robot=1e6 * t / B,
+                                  solved_fraction=float(np.mean(status == QP.SOLVED))))
+            report()
+            print(f"batch {B}, warm-started one control period later, {k} iterations: {1e6 * t:.1f} us per call, "
+                  f"{1e6 * t / B:.3f} us per robot, solved {int(np.sum(status == QP.SOLVED))}/{B}")
+    out = report()
     print(f"wrote {args.out}")
     return out
 
