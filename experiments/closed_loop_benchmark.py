@@ -1,7 +1,8 @@
 """Throughput of the closed loop: simulated seconds per wall-clock second, batch 1 and batched.
 
     python -m experiments.closed_loop_benchmark [--experiment double_support|four_contacts]
-        [--batches 1,4096] [--duration 2.0] [--chunk 0] [--float32] [--out results/closed_loop_benchmark.json]
+        [--batches 1,4096] [--duration 2.0] [--chunk 0] [--float32] [--controller analytic|qp]
+        [--qp-iters K] [--out results/closed_loop_benchmark.json]
 
 Each robot of a batch runs the whole closed loop (MJX plant at 1 kHz, controller at 100 Hz)
 with its own gains: the CoM stiffness and momentum damping spread linearly between those of
@@ -10,7 +11,9 @@ with its own gains: the CoM stiffness and momentum damping spread linearly betwe
 timed apart from the run. ``--chunk N`` runs a batch as sequential vmapped chunks of N robots
 (``jax.lax.map`` with ``batch_size``), which bounds memory. Prints a table and writes JSON:
 per batch ``compile_s``, ``run_s``, ``sim_seconds_per_wall_second`` (batch x duration / run_s),
-``robot_steps_per_second`` (plant steps of all robots per second), ``fell_fraction``; the JSON is
+``robot_steps_per_second`` (plant steps of all robots per second), ``fell_fraction``,
+``tsid_ok_fraction`` and, with ``--controller qp`` (warm-started, ``--qp-iters`` iterations per
+control step), ``qp_solved_fraction`` (control steps whose QP reported solved); the JSON is
 rewritten after every batch.
 """
 
@@ -34,7 +37,7 @@ def _setup(args):
     if args.experiment == "four_contacts":
         from experiments.four_contacts import setup
 
-        e = setup(args.robot, duration=args.duration, dtype=dtype)
+        e = setup(args.robot, duration=args.duration, dtype=dtype, controller=args.controller)
         e["robot"] = e["robot"].astype(dtype)
         base = e["params"]
 
@@ -48,7 +51,7 @@ def _setup(args):
     plant = make_plant(robot.mj_model)
     _, centres = sole_polygons(robot)
     qpos0 = robot.mj_model.key_qpos[0]
-    cfg = LoopConfig(duration=args.duration)
+    cfg = LoopConfig(duration=args.duration, controller=args.controller)
 
     def params_for(s):
         return default_params(robot, qpos0[7:], dtype=dtype, com_omega=6.0 + 4.0 * s)
@@ -61,8 +64,12 @@ def run(args):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     from experiments.closed_loop import compile_and_run, rollout
+    from wbc_jax.control import qp as QP
+
+    from experiments.double_support import with_qp_iters
 
     e, params_for = _setup(args)
+    e = with_qp_iters(e, args.qp_iters)
     cfg = e["cfg"]
     rows = []
     for batch in args.batches:
@@ -79,8 +86,10 @@ def run(args):
             logs = rollout(e["robot"], e["plant"], p, cfg, e["qpos0"], k, sole_centres=e["centres"],
                            arm_points=e["arm_points"])
             h = logs["base_height"]
-            return dict(fell=jnp.min(h) < h[0] - 0.1, tsid_ok=jnp.mean(logs["tsid_ok"]),
-                        final_com=logs["com"][-1])
+            out = dict(fell=jnp.min(h) < h[0] - 0.1, tsid_ok=jnp.mean(logs["tsid_ok"]), final_com=logs["com"][-1])
+            if cfg.controller == "qp":
+                out["qp_solved"] = jnp.mean(logs["qp_status"] == QP.SOLVED)
+            return out
 
         if args.chunk and args.chunk < batch:
             fn = lambda P, K: jax.lax.map(lambda a: one(*a), (P, K), batch_size=args.chunk)  # noqa: E731
@@ -92,11 +101,14 @@ def run(args):
                    robot_steps_per_second=batch * cfg.n_control * cfg.substeps / t_run,
                    fell_fraction=float(np.mean(np.asarray(out["fell"]))),
                    tsid_ok_fraction=float(np.mean(np.asarray(out["tsid_ok"]))), chunk=args.chunk or None)
+        if "qp_solved" in out:
+            row["qp_solved_fraction"] = float(np.mean(np.asarray(out["qp_solved"])))
         rows.append(row)
         print(f"batch {batch:6d}  compile {t_compile:7.1f} s  run {t_run:8.2f} s  "
               f"{row['sim_seconds_per_wall_second']:9.2f} sim-s/wall-s  fell {row['fell_fraction']:.3f}", flush=True)
         # rewritten after every batch, so a run stopped by a time limit keeps what it measured
         result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
+                      controller=cfg.controller, qp_iters=cfg.qp_iters if cfg.controller == "qp" else None,
                       control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
                       device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                       n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())
@@ -113,8 +125,15 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds per rollout")
     ap.add_argument("--chunk", type=int, default=0, help="robots per sequential vmapped chunk (0: whole batch)")
     ap.add_argument("--float32", action="store_true")
+    ap.add_argument("--controller", choices=("analytic", "qp"), default="analytic")
+    ap.add_argument("--qp-iters", type=int, default=None,
+                    help="interior-point iterations per control step of the QP controller (default: the loop's)")
     ap.add_argument("--out", default="results/closed_loop_benchmark.json")
-    return run(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    if args.qp_iters is not None and (args.controller != "qp" or args.qp_iters < 1):
+        ap.error(f"--qp-iters takes a positive count, with --controller qp (got {args.qp_iters} "
+                 f"with --controller {args.controller})")
+    return run(args)
 
 
 if __name__ == "__main__":
