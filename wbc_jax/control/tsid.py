@@ -175,7 +175,7 @@ def pinv_and_projector(a, cutoff):
 
     The projector is formed as ``V_k V_k^T`` from the kept right singular vectors, not as the
     product ``a^+ a``: the product carries the rounding error of ``a^+`` times the condition
-    number of ``a`` (about ``1e-3`` in float32 for the iCub's contact constraints, whose
+    number of ``a`` (about ``1e-4`` in float32 for the iCub's contact constraints, whose
     condition number is near 800), and a null-space projector ``I - a^+ a`` that far from
     idempotent hands spurious directions of that size to the next priority level, which then
     inverts them (the GPU's batched products round differently from the CPU's and made 10 %
