@@ -2,7 +2,7 @@
 
     python -m experiments.closed_loop_benchmark [--experiment double_support|four_contacts]
         [--batches 1,4096] [--duration 2.0] [--chunk 0] [--float32] [--controller analytic|qp]
-        [--qp-iters K] [--out results/closed_loop_benchmark.json]
+        [--qp-iters K] [--qr-unroll U] [--out results/closed_loop_benchmark.json]
 
 Each robot of a batch runs the whole closed loop (MJX plant at 1 kHz, controller at 100 Hz)
 with its own gains: the CoM stiffness and momentum damping spread linearly between those of
@@ -14,7 +14,9 @@ per batch ``compile_s``, ``run_s``, ``sim_seconds_per_wall_second`` (batch x dur
 ``robot_steps_per_second`` (plant steps of all robots per second), ``fell_fraction``,
 ``tsid_ok_fraction`` and, with ``--controller qp`` (warm-started, ``--qp-iters`` iterations per
 control step), ``qp_solved_fraction`` (control steps whose QP reported solved); the JSON is
-rewritten after every batch.
+rewritten after every batch. ``--qr-unroll U`` sets the controller's
+:data:`wbc_jax.control.tsid.HOUSEHOLDER_UNROLL` (0: fully unrolled; GPU only, the CPU does not
+take the QR path).
 """
 
 from __future__ import annotations
@@ -68,6 +70,9 @@ def run(args):
 
     from experiments.double_support import with_qp_iters
 
+    from wbc_jax.control import tsid as TSID
+
+    TSID.HOUSEHOLDER_UNROLL = True if getattr(args, "qr_unroll", 1) == 0 else getattr(args, "qr_unroll", 1)
     e, params_for = _setup(args)
     e = with_qp_iters(e, args.qp_iters)
     cfg = e["cfg"]
@@ -109,6 +114,7 @@ def run(args):
         # rewritten after every batch, so a run stopped by a time limit keeps what it measured
         result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
                       controller=cfg.controller, qp_iters=cfg.qp_iters if cfg.controller == "qp" else None,
+                      qr_unroll=getattr(args, "qr_unroll", 1),
                       control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
                       device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                       n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())
@@ -128,8 +134,12 @@ def main(argv=None):
     ap.add_argument("--controller", choices=("analytic", "qp"), default="analytic")
     ap.add_argument("--qp-iters", type=int, default=None,
                     help="interior-point iterations per control step of the QP controller (default: the loop's)")
+    ap.add_argument("--qr-unroll", type=int, default=1,
+                    help="unroll of the controller's Householder QR loops (1: loops, 0: fully unrolled)")
     ap.add_argument("--out", default="results/closed_loop_benchmark.json")
     args = ap.parse_args(argv)
+    if args.qr_unroll < 0:
+        ap.error(f"--qr-unroll takes a count >= 0 (0: fully unrolled), got {args.qr_unroll}")
     if args.qp_iters is not None and (args.controller != "qp" or args.qp_iters < 1):
         ap.error(f"--qp-iters takes a positive count, with --controller qp (got {args.qp_iters} "
                  f"with --controller {args.controller})")

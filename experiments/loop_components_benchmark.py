@@ -1,7 +1,7 @@
 """Where the closed loop's time goes: the plant step, the controller step, and the SVDs.
 
     python -m experiments.loop_components_benchmark [--batches 1,4096] [--float32]
-        [--cases plant_step,control_step,svd_18x50] [--out results/loop_components.json]
+        [--cases plant_step,control_step,svd_18x50] [--qr-unroll 1,0] [--out results/loop_components.json]
 
 Times, each as a ``lax.scan`` compiled apart and run on a fixed standing state of the iCub,
 at every batch size (``vmap``):
@@ -16,6 +16,11 @@ at every batch size (``vmap``):
 * ``pinv_<rows>x<cols>``: the controller's pseudo-inverse of that size
   (:func:`wbc_jax.control.tsid.pinv`: off the CPU, a matrix with a side above 32 goes through
   a Householder QR to its small side before the SVD; on the CPU, LAPACK's SVD directly).
+
+``--qr-unroll U,...`` times ``control_step`` and the ``pinv_*`` cases once for each ``unroll`` of
+the Householder QR's loops (:data:`wbc_jax.control.tsid.HOUSEHOLDER_UNROLL`; 1: loops, 0: fully
+unrolled, k: k iterations at a time); every row records its ``qr_unroll``. It changes nothing on
+the CPU, where the QR path is not taken.
 
 Prints milliseconds per call and per robot, writes JSON (after every case).
 """
@@ -86,7 +91,10 @@ def run(args):
     from experiments.closed_loop import LoopConfig, control, default_params, make_plant
     from experiments.double_support import sole_polygons
     from wbc_jax import RobotState
+    from wbc_jax.control import tsid as TSID
     from wbc_jax.control.tsid import pinv
+
+    unroll0 = TSID.HOUSEHOLDER_UNROLL
 
     dtype = jnp.float32 if args.float32 else jnp.float64
     robot = wbc_jax.load_robot(args.robot, scene="flat").astype(dtype)
@@ -141,20 +149,25 @@ def run(args):
             cases[f"pinv_{name}"] = (g, tile(a))
         cases = {n: v for n, v in cases.items() if n in wanted}
         for name, (f, x) in cases.items():
-            try:
-                t_compile, t = _time(jax.vmap(_repeat(f)), x)
-                row = dict(batch=batch, case=name, compile_s=t_compile, ms_per_call=1e3 * t,
-                           us_per_robot=1e6 * t / batch)
-            except Exception as e:  # an algorithm the backend lacks
-                row = dict(batch=batch, case=name, error=f"{type(e).__name__}: {str(e)[:200]}")
-            rows.append(row)
-            msg = (f"{row['ms_per_call']:10.3f} ms/call {row['us_per_robot']:10.2f} us/robot"
-                   if "error" not in row else row["error"][:80])
-            print(f"batch {batch:6d} {name:28s} {msg}", flush=True)
-            # rewritten after every case, so a run stopped by a time limit keeps what it measured
-            result = dict(precision="float32" if args.float32 else "float64", rows=rows,
-                          device=jax.devices()[0].device_kind, jax=jax.__version__, mujoco=mujoco.__version__)
-            out = write_report(args.out, result)
+            unrolls = args.qr_unroll if name == "control_step" or name.startswith("pinv_") else args.qr_unroll[:1]
+            for unroll in unrolls:
+                TSID.HOUSEHOLDER_UNROLL = True if unroll == 0 else unroll  # read when _time traces f
+                try:
+                    t_compile, t = _time(jax.vmap(_repeat(f)), x)
+                    row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile, ms_per_call=1e3 * t,
+                               us_per_robot=1e6 * t / batch)
+                except Exception as e:  # an algorithm the backend lacks
+                    row = dict(batch=batch, case=name, qr_unroll=unroll, error=f"{type(e).__name__}: {str(e)[:200]}")
+                finally:
+                    TSID.HOUSEHOLDER_UNROLL = unroll0
+                rows.append(row)
+                msg = (f"{row['ms_per_call']:10.3f} ms/call {row['us_per_robot']:10.2f} us/robot"
+                       if "error" not in row else row["error"][:80])
+                print(f"batch {batch:6d} {name:28s} unroll {unroll:<3d} {msg}", flush=True)
+                # rewritten after every case, so a run stopped by a time limit keeps what it measured
+                result = dict(precision="float32" if args.float32 else "float64", rows=rows,
+                              device=jax.devices()[0].device_kind, jax=jax.__version__, mujoco=mujoco.__version__)
+                out = write_report(args.out, result)
     print(f"wrote {out}")
     return result
 
@@ -166,8 +179,12 @@ def main(argv=None):
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--cases", type=lambda s: [c for c in s.split(",") if c], default=None,
                     help="time only these comma-separated cases (a name, or a prefix such as svd_18x50)")
+    ap.add_argument("--qr-unroll", type=lambda s: [int(x) for x in s.split(",")], default=[1],
+                    help="unroll values of the Householder QR's loops to time the controller with (0: full)")
     ap.add_argument("--out", default="results/loop_components.json")
     args = ap.parse_args(argv)
+    if not args.qr_unroll or min(args.qr_unroll) < 0:
+        ap.error(f"--qr-unroll takes counts >= 0 (0: fully unrolled), got {args.qr_unroll}")
     try:
         selected_cases(args.cases)
     except ValueError as e:

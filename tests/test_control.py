@@ -549,6 +549,11 @@ def test_householder_qr():
     assert_rel(Ry, Rn * sign[:, None], 1e-12)
     with pytest.raises(ShapeError, match="at least as many rows"):
         householder_qr(x.T)
+    # unrolled loops: the same reflections
+    for unroll in (True, 4):
+        Qu, Ru = jax.jit(lambda a, u=unroll: householder_qr(a, unroll=u))(x)
+        assert_rel(Qu, Q, 1e-13)
+        assert_rel(Ru, R, 1e-13)
 
 
 def test_null_space_projector_is_a_projector_to_rounding_level_in_float32():

@@ -65,16 +65,24 @@ def default_rtol(dtype) -> float:
 #: SVD costs 560 us per robot at batch 512, the 6 x 12 one 0.4 us).
 SMALL_SVD = 32
 
+#: Default ``unroll`` of :func:`householder_qr`'s two ``lax.fori_loop`` s, read when a function
+#: is traced (set it before the first call of a jitted controller): 1 keeps them loops (short
+#: compilation), ``True`` unrolls them into straight-line code (no per-iteration loop overhead
+#: on the GPU, a longer compilation), ``k`` unrolls ``k`` iterations at a time.
+HOUSEHOLDER_UNROLL = 1
 
-def householder_qr(x):
+
+def householder_qr(x, unroll=None):
     """Thin QR ``x = Q R`` of ``x`` (m, k), ``m >= k``: ``Q`` (m, k) with orthonormal columns,
     ``R`` (k, k) upper triangular, by ``k`` Householder reflections in a ``lax.fori_loop``.
 
     Only matrix products and elementwise operations, so that ``vmap`` batches it on every
     backend (a vmapped LAPACK/cuSOLVER QR need not be). A column that is already zero below
     the diagonal gets no reflection, so rank-deficient ``x`` is fine. Not meant to be
-    differentiated (:func:`pinv` has its own derivative rule).
+    differentiated (:func:`pinv` has its own derivative rule). ``unroll``: that of the loops
+    (default :data:`HOUSEHOLDER_UNROLL`).
     """
+    unroll = HOUSEHOLDER_UNROLL if unroll is None else unroll
     m, k = x.shape
     if m < k:
         raise ShapeError(f"householder_qr: x must have at least as many rows as columns, got {x.shape}")
@@ -92,13 +100,13 @@ def householder_qr(x):
         R = R - 2.0 * jnp.outer(v, v @ R)
         return R, V.at[:, j].set(v)
 
-    R, V = jax.lax.fori_loop(0, k, reduce, (x, jnp.zeros((m, k), x.dtype)))
+    R, V = jax.lax.fori_loop(0, k, reduce, (x, jnp.zeros((m, k), x.dtype)), unroll=unroll)
 
     def accumulate(i, Q):  # Q = H_0 H_1 ... H_{k-1} [I_k; 0], the last reflection first
         v = V[:, k - 1 - i]
         return Q - 2.0 * jnp.outer(v, v @ Q)
 
-    Q = jax.lax.fori_loop(0, k, accumulate, jnp.eye(m, k, dtype=x.dtype))
+    Q = jax.lax.fori_loop(0, k, accumulate, jnp.eye(m, k, dtype=x.dtype), unroll=unroll)
     return Q, jnp.triu(R[:k])
 
 
