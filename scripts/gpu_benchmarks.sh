@@ -32,7 +32,7 @@ case $s in
 dyn) step dynamics ${DYN_S:-200} python3 -m experiments.dynamics_benchmark --robot $R --batch ${DYN_BATCHES:-1 64 1024 8192 32768} --no-estimation ${DYN_ARGS---profile 8192 --ablations 8192} --out $OUT/dynamics_benchmark_h100.json ;;
 ident) step ident 150 python3 -m identification.benchmark --robot $R --out $OUT/inertial_benchmark_h100.json ;;
 loopc) step loopc ${LOOPC_S:-120} python3 -m experiments.loop_components_benchmark --robot $R --batches ${LOOPC_BATCHES:-1,512,4096} --float32 --cases ${LOOPC_CASES:-plant_step,control_step,pinv} --qr-unroll ${LOOPC_UNROLL:-1,0} --out $OUT/loop_components_h100.json ;;
-qp) step qp ${QP_S:-240} python3 -m experiments.qp_benchmark --robot $R --batch 1 16 256 1024 4096 --float32 --ablate-iters 1 10 --ablate-bounds --warm-iters 6 8 12 --out $OUT/qp_benchmark_h100.json ;;
+qp) step qp ${QP_S:-240} python3 -m experiments.qp_benchmark --robot $R --batch 1 16 256 1024 4096 --float32 --ablate-iters 1 10 --ablate-bounds --warm-iters 4 5 6 8 12 --out $OUT/qp_benchmark_h100.json ;;
 acc) step acc 120 python3 -m experiments.qp_float32_accuracy --robot $R --batch 4096 --chunk 4096 --out $OUT/qp_float32_accuracy_h100.json ;;
 closed) step closed ${CLOSED_S:-150} python3 -m experiments.closed_loop_benchmark --robot $R --batches ${CLOSED_BATCHES:-1,4096} --duration ${CLOSED_DUR:-2.0} ${CLOSED_ARGS:-} --out $OUT/closed_loop_h100.json ;;
 probe) step probe 300 python3 -m experiments.sweep --design ${DESIGN:-default} --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R --out $OUT/sweep_probe ;;
