@@ -29,6 +29,7 @@ pass once.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import Callable
 
@@ -392,6 +393,21 @@ def make_plant(mj_model) -> Plant:
     sites = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f) for f in FEET)
     arms = tuple((gid(f"{s}_forearm_capsule"), gid(f"{s}_hand_capsule")) for s in SIDES)
     return Plant(mjx.put_model(mj_model), mj_model, (gid("l_sole_box"), gid("r_sole_box")), arms, np.asarray(sites))
+
+
+def feet_only_contacts(plant: Plant) -> Plant:
+    """``plant`` with the arms' collision geoms (forearm and hand capsules) taken out of collision
+    (``contype = conaffinity = 0``), so that only the soles touch the ground. On flat ground in
+    double support the arms never reach it before the base has dropped by the fall criterion,
+    and the step has half the contacts (8 instead of 16) and 64 constraint rows instead of 96; the
+    arms' touch sensors then read 0. A copy: ``plant`` is unchanged."""
+    m = copy.deepcopy(plant.mj_model)
+    for pair in plant.arm_geoms:
+        for g in pair:
+            if g >= 0:
+                m.geom_contype[g] = 0
+                m.geom_conaffinity[g] = 0
+    return make_plant(m)
 
 
 def contact_wrenches(plant: Plant, d, groups):

@@ -12,7 +12,8 @@
      "seed": 0, "kind": "grid" | "random", "size": 4096,
      "parameters": {NAME: SPEC, ...},     # the varied parameters
      "fixed": {NAME: VALUE or {"like": NAME, "scale": s}, ...},
-     "solver_iterations": 0, "solver_ls_iterations": 0}   # plant solver limits (0: the model's)
+     "solver_iterations": 0, "solver_ls_iterations": 0,   # plant solver limits (0: the model's)
+     "plant_contacts": "all" | "feet"}   # "feet": the plant collides only the soles (double support)
 
 ``NAME`` is a parameter of :data:`experiments.sweep_loop.PARAMETERS` (gains, CoM reference,
 controller-model mass and CoM errors, friction, pushes, table height, F/T noise and bias, motor
@@ -121,7 +122,7 @@ DEFAULT_DESIGN = {
 
 DESIGN_KEYS = {"name", "experiment", "actuation", "duration", "settle", "dtype", "seed", "kind", "size", "parameters",
                "fixed", "true_motor_seed", "true_motor_spread", "robot", "plots", "solver_iterations",
-               "solver_ls_iterations"}
+               "solver_ls_iterations", "plant_contacts"}
 
 
 def _errors():
@@ -200,9 +201,16 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
              true_motor_spread=float(design.get("true_motor_spread", 0.3)),
              robot=str(robot or design.get("robot", "iCubGazeboV2_5")), plots=design.get("plots"),
              solver_iterations=int(design.get("solver_iterations", 0)),
-             solver_ls_iterations=int(design.get("solver_ls_iterations", 0)))
+             solver_ls_iterations=int(design.get("solver_ls_iterations", 0)),
+             plant_contacts=design.get("plant_contacts", "all"))
     if d["solver_iterations"] < 0 or d["solver_ls_iterations"] < 0:
         raise E.DesignError("solver_iterations and solver_ls_iterations must be >= 0 (0: the model's own)")
+    if d["plant_contacts"] not in ("all", "feet"):
+        raise E.DesignError(f"plant_contacts {d['plant_contacts']!r}: 'all' (every collision geom of the scene) "
+                            "or 'feet' (the soles only)")
+    if d["plant_contacts"] == "feet" and d["experiment"] != "double_support":
+        raise E.DesignError(f"plant_contacts 'feet' is for double_support; {d['experiment']} needs the arms' "
+                            "contacts with the table")
     if duration is not None:
         d["duration"] = float(duration)
     if d["experiment"] not in ("double_support", "four_contacts"):
@@ -517,7 +525,7 @@ def _base(d):
     spec = BaseSpec(experiment=d["experiment"], robot=d["robot"], duration=d["duration"], actuation=d["actuation"],
                     dtype=d["dtype"], true_motor_seed=d["true_motor_seed"], true_motor_spread=d["true_motor_spread"],
                     settle=d["settle"], solver_iterations=d["solver_iterations"],
-                    solver_ls_iterations=d["solver_ls_iterations"])
+                    solver_ls_iterations=d["solver_ls_iterations"], plant_contacts=d.get("plant_contacts", "all"))
     key = ("base", spec)
     if key not in _CACHE:
         _CACHE[key] = make_base(spec)

@@ -130,6 +130,7 @@ class BaseSpec:
     settle: float = 1.0
     solver_iterations: int = 0  # plant constraint-solver iteration limit (0: the model's own)
     solver_ls_iterations: int = 0  # its line-search iteration limit (0: the model's own)
+    plant_contacts: str = "all"  # "feet": the plant collides only the soles with the ground
 
 
 def _cast_tree(tree, dtype):
@@ -161,6 +162,14 @@ def make_base(spec: BaseSpec) -> dict:
 
         raise DesignError(f"unknown experiment {spec.experiment!r}; known: double_support, four_contacts")
     e["cfg"] = dataclasses.replace(e["cfg"], settle=spec.settle)
+    if spec.plant_contacts == "feet":
+        from experiments.closed_loop import feet_only_contacts
+
+        e["plant"] = feet_only_contacts(e["plant"])
+    elif spec.plant_contacts != "all":
+        from wbc_jax.errors import DesignError
+
+        raise DesignError(f"plant_contacts {spec.plant_contacts!r}: 'all' or 'feet'")
     plant = e["plant"]
     pm = _cast_tree(plant.mjx_model, dtype)
     if spec.solver_iterations or spec.solver_ls_iterations:

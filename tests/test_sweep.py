@@ -90,6 +90,49 @@ def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solv
     assert {k: fast[k] for k in same} == {k: default[k] for k in same}
 
 
+def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
+    """The shipped ``default_feet_contacts.json`` is the default study with ``plant_contacts``
+    "feet": its plant collides only the soles (8 contacts instead of 16 in MJX, 64 constraint rows instead of 96), and standing on
+    its soles, the arms touching nothing, MuJoCo C gives it the same accelerations and contact
+    forces as the full scene."""
+    import mujoco
+    from mujoco import mjx
+
+    import wbc_jax
+    from experiments.closed_loop import feet_only_contacts, make_plant
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_feet_contacts.json"
+    feet, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
+    assert (feet["plant_contacts"], default["plant_contacts"]) == ("feet", "all")
+    same = {k for k in default if k not in ("name", "plant_contacts")}
+    assert {k: feet[k] for k in same} == {k: default[k] for k in same}
+
+    robot = wbc_jax.load_robot("iCubGazeboV2_5", scene="flat")
+    full = make_plant(robot.mj_model)
+    cut = feet_only_contacts(full)
+    assert cut.mj_model is not full.mj_model and cut.arm_geoms == full.arm_geoms
+    arms = [g for pair in full.arm_geoms for g in pair]
+    assert np.all(full.mj_model.geom_contype[arms] == 1)  # the original is untouched
+    assert np.all(cut.mj_model.geom_contype[arms] == 0) and np.all(cut.mj_model.geom_conaffinity[arms] == 0)
+    others = [g for g in range(full.mj_model.ngeom) if g not in arms]
+    np.testing.assert_array_equal(cut.mj_model.geom_contype[others], full.mj_model.geom_contype[others])
+    n_con = [mjx.make_data(p.mjx_model)._impl.contact.dist.shape[0] for p in (full, cut)]
+    assert n_con == [16, 8]
+    d = mujoco.MjData(full.mj_model)  # standing on its soles: 0.1 s after the keyframe, no torque
+    d.qpos[:] = full.mj_model.key_qpos[0]
+    for _ in range(100):
+        mujoco.mj_step(full.mj_model, d)
+    acc = []
+    for p in (full, cut):
+        e = mujoco.MjData(p.mj_model)
+        e.qpos[:], e.qvel[:] = d.qpos, d.qvel
+        mujoco.mj_forward(p.mj_model, e)
+        acc.append((e.qacc.copy(), e.ncon, float(np.abs(e.efc_force).sum())))
+    np.testing.assert_allclose(acc[1][0], acc[0][0], rtol=1e-12, atol=1e-9)
+    assert acc[0][1] == acc[1][1] > 0  # the same contacts are active: the soles'
+    np.testing.assert_allclose(acc[1][2], acc[0][2], rtol=1e-12)
+
+
 @pytest.mark.parametrize("design, size, error, match", [
     ({"parameters": {"mass_eror": [0.1]}}, 1, UnknownNameError, "mass_eror"),
     ({"parameters": {}}, 4, DesignError, "varies no parameter"),
@@ -102,6 +145,9 @@ def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solv
     ({"parameters": {"friction": [0.0, 1.0]}}, 2, DesignError, "friction"),
     ({"parameters": {"mass_error": [0.1]}, "fixed": {"mass_error": 0.2}}, 1, DesignError, "both varied and fixed"),
     ({"parameters": {"mass_error": [0.1]}, "color": 1}, 1, DesignError, "color"),
+    ({"parameters": {"mass_error": [0.1]}, "plant_contacts": "hands"}, 1, DesignError, "plant_contacts"),
+    ({"experiment": "four_contacts", "parameters": {"mass_error": [0.1]}, "plant_contacts": "feet"}, 1, DesignError,
+     "needs the arms"),
     ({"kind": "random", "parameters": {"com_omega": {"loguniform": [0.0, 2.0]}}}, 3, DesignError, "com_omega"),
 ])
 def test_bad_designs_are_refused(design, size, error, match, tmp_path):
