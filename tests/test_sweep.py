@@ -92,9 +92,9 @@ def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solv
 
 def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     """The shipped ``default_feet_contacts.json`` is the default study with ``plant_contacts``
-    "feet": its plant collides only the soles (8 contacts instead of 16 in MJX, 64 constraint rows instead of 96), and standing on
-    its soles, the arms touching nothing, MuJoCo C gives it the same accelerations and contact
-    forces as the full scene."""
+    "feet": its plant collides only the soles (8 contacts instead of 16 in MJX, 64 constraint
+    rows instead of 96), and standing on its soles, the arms touching nothing, MuJoCo C gives it
+    the same accelerations and contact forces as the full scene."""
     import mujoco
     from mujoco import mjx
 
@@ -386,7 +386,8 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
             log = dict(t=jnp.asarray(k * cfg.control_dt, dtype), base_height=jnp.asarray(0.6, dtype),
                        com=jnp.zeros(3, dtype), com_des=jnp.zeros(3, dtype),
                        foot_wrench_world=jnp.asarray([[0.0, 0.0, 160.0, 0.0, 0.0, 0.0]] * 2, dtype),
-                       sole_pos=jnp.zeros((2, 3), dtype), sole_rot=jnp.tile(jnp.eye(3, dtype=dtype).reshape(1, 9), (2, 1)),
+                       sole_pos=jnp.zeros((2, 3), dtype),
+                       sole_rot=jnp.tile(jnp.eye(3, dtype=dtype).reshape(1, 9), (2, 1)),
                        tau=jnp.zeros(3, dtype), tau_applied=jnp.zeros(3, dtype), tsid_ok=jnp.asarray(k != bad_step),
                        q=jnp.zeros(3, dtype), q_des=jnp.zeros(3, dtype), skin=jnp.zeros(2, bool),
                        arm_wrench_world=jnp.zeros((2, 6), dtype))
