@@ -1,7 +1,8 @@
 """Where the closed loop's time goes: the plant step, the controller step, and the SVDs.
 
     python -m experiments.loop_components_benchmark [--batches 1,4096] [--float32]
-        [--cases plant_step,control_step,svd_18x50] [--qr-unroll 1,0] [--out results/loop_components.json]
+        [--cases plant_step,control_step,svd_18x50] [--qr-unroll 1,0] [--cost-analysis]
+        [--out results/loop_components.json]
 
 Times, each as a ``lax.scan`` compiled apart and run on a fixed standing state of the iCub,
 at every batch size (``vmap``):
@@ -21,6 +22,11 @@ at every batch size (``vmap``):
 the Householder QR's loops (:data:`wbc_jax.control.tsid.HOUSEHOLDER_UNROLL`; 1: loops, 0: fully
 unrolled, k: k iterations at a time); every row records its ``qr_unroll``. It changes nothing on
 the CPU, where the QR path is not taken.
+
+``--cost-analysis`` adds to each row XLA's own estimate for one vmapped call of the case
+(compiled apart, no scan): ``xla_flops_per_robot`` and ``xla_bytes_per_robot``. XLA counts the
+body of a ``while`` loop once whatever its trip count, so for the plant step (MJX's constraint
+solver iterates) they are those of one solver iteration and a lower bound.
 
 Prints milliseconds per call and per robot, writes JSON (after every case).
 """
@@ -156,6 +162,11 @@ def run(args):
                     t_compile, t = _time(jax.vmap(_repeat(f)), x)
                     row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile, ms_per_call=1e3 * t,
                                us_per_robot=1e6 * t / batch)
+                    if args.cost_analysis:
+                        ca = jax.jit(jax.vmap(f)).lower(x).compile().cost_analysis()
+                        ca = (ca[0] if isinstance(ca, (list, tuple)) else ca) or {}
+                        row.update(xla_flops_per_robot=float(ca.get("flops", np.nan)) / batch,
+                                   xla_bytes_per_robot=float(ca.get("bytes accessed", np.nan)) / batch)
                 except Exception as e:  # an algorithm the backend lacks
                     row = dict(batch=batch, case=name, qr_unroll=unroll, error=f"{type(e).__name__}: {str(e)[:200]}")
                 finally:
@@ -181,6 +192,8 @@ def main(argv=None):
                     help="time only these comma-separated cases (a name, or a prefix such as svd_18x50)")
     ap.add_argument("--qr-unroll", type=lambda s: [int(x) for x in s.split(",")], default=[1],
                     help="unroll values of the Householder QR's loops to time the controller with (0: full)")
+    ap.add_argument("--cost-analysis", action="store_true",
+                    help="add XLA's flop and byte estimates of one vmapped call to each row")
     ap.add_argument("--out", default="results/loop_components.json")
     args = ap.parse_args(argv)
     if not args.qr_unroll or min(args.qr_unroll) < 0:
