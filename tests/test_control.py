@@ -556,6 +556,34 @@ def test_householder_qr():
         assert_rel(Ru, R, 1e-13)
 
 
+def _scan_unrolls(jaxpr, found):
+    """The ``unroll`` of every ``scan`` in ``jaxpr`` and its sub-jaxprs (both platform branches)."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            found.append(eqn.params["unroll"])
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                sub = getattr(sub, "jaxpr", sub)
+                if hasattr(sub, "eqns"):
+                    _scan_unrolls(sub, found)
+    return found
+
+
+def test_householder_unroll_setting_reaches_every_new_trace(monkeypatch):
+    """``HOUSEHOLDER_UNROLL`` is read each time ``pinv`` is traced, also after an earlier trace of
+    the same shapes with another value (the GPU branch's QR loops: 18 reflections here)."""
+    import wbc_jax.control.tsid as T
+
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(18, 50)))
+    seen = []
+    for unroll, expect in ((1, 1), (True, 18), (4, 4), (1, 1)):
+        monkeypatch.setattr(T, "HOUSEHOLDER_UNROLL", unroll)
+        found = _scan_unrolls(jax.make_jaxpr(lambda x: pinv(x, 1e-9))(a).jaxpr, [])
+        assert found and set(found) == {expect}, (unroll, found)
+        seen.append(expect)
+    assert seen == [1, 18, 4, 1]
+
+
 def test_null_space_projector_is_a_projector_to_rounding_level_in_float32():
     """The TSID recursion's projectors ``a^+ a`` come from the SVD's kept right singular vectors
     (:func:`pinv_and_projector`). In float32, for matrices as ill-conditioned as the iCub's

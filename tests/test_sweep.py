@@ -366,10 +366,10 @@ def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_success_counts_tsid_steps_without_a_quotient(dtype):
-    """A rollout succeeds only if every TSID step passed: the reducer compares the count of good
-    steps with the count of steps (a quotient compared with 1.0 failed on the GPU, where
-    150 / 150 is computed as 150 x rounded(1/150) = 0.99999994), and reports the fraction as
-    exactly 1.0 then; one failed step makes the rollout fail, with the fraction (T - 1) / T."""
+    """A rollout succeeds only if every TSID step passed, and the fraction is then exactly 1.0;
+    one failed step makes the rollout fail, with the fraction (T - 1) / T. (The reducer compares
+    counts because the quotient compared with 1.0 failed on the GPU, where 150 / 150 came out as
+    0.99999994; the CPU divides exactly, so this test checks the rule, not that rounding.)"""
     from experiments.closed_loop import LoopConfig
     from experiments.sweep_loop import MetricsReducer
 

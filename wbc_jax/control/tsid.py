@@ -110,16 +110,17 @@ def householder_qr(x, unroll=None):
     return Q, jnp.triu(R[:k])
 
 
-def thin_svd_by_qr(a):
+def thin_svd_by_qr(a, unroll=None):
     """``u, s, vh`` of ``a`` (r, n), thin, by reducing ``a`` to its min(r, n)-square triangular
     factor with :func:`householder_qr` first: an orthogonal transformation, which leaves the
-    singular values as they are, so that the SVD proper is of the small side only."""
+    singular values as they are, so that the SVD proper is of the small side only. ``unroll``:
+    that of the QR's loops (default :data:`HOUSEHOLDER_UNROLL`)."""
     r, n = a.shape
     if r <= n:  # a^T = Q R, a = R^T Q^T = u s (Q w)^T with R^T = u s w^T
-        Q, R = householder_qr(a.T)
+        Q, R = householder_qr(a.T, unroll)
         u, s, wh = jnp.linalg.svd(R.T, full_matrices=False)
         return u, s, (Q @ wh.T).T
-    Q, R = householder_qr(a)  # a = Q R = (Q u) s vh
+    Q, R = householder_qr(a, unroll)  # a = Q R = (Q u) s vh
     u, s, vh = jnp.linalg.svd(R, full_matrices=False)
     return Q @ u, s, vh
 
@@ -132,8 +133,9 @@ def _thin_svd(a):
     r, n = a.shape
     if max(r, n) <= SMALL_SVD or min(r, n) == 0:
         return jnp.linalg.svd(a, full_matrices=False)
+    unroll = HOUSEHOLDER_UNROLL  # read now: a fresh branch function, so no cached trace keeps an old value
     return jax.lax.platform_dependent(a, cpu=lambda x: tuple(jnp.linalg.svd(x, full_matrices=False)),
-                                      default=thin_svd_by_qr)
+                                      default=lambda x: thin_svd_by_qr(x, unroll))
 
 
 @jax.custom_jvp
