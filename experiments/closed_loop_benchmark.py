@@ -66,13 +66,12 @@ def run(args):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     from experiments.closed_loop import compile_and_run, rollout
-    from wbc_jax.control import qp as QP
-
     from experiments.double_support import with_qp_iters
-
+    from wbc_jax.control import qp as QP
     from wbc_jax.control import tsid as TSID
 
-    TSID.HOUSEHOLDER_UNROLL = True if getattr(args, "qr_unroll", 1) == 0 else getattr(args, "qr_unroll", 1)
+    qr_unroll = getattr(args, "qr_unroll", 1)
+    TSID.HOUSEHOLDER_UNROLL = qr_unroll
     e, params_for = _setup(args)
     e = with_qp_iters(e, args.qp_iters)
     cfg = e["cfg"]
@@ -114,7 +113,7 @@ def run(args):
         # rewritten after every batch, so a run stopped by a time limit keeps what it measured
         result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
                       controller=cfg.controller, qp_iters=cfg.qp_iters if cfg.controller == "qp" else None,
-                      qr_unroll=getattr(args, "qr_unroll", 1),
+                      qr_unroll=qr_unroll,
                       control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
                       device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
                       n_devices=len(jax.devices()), jax=jax.__version__, host=platform.node())

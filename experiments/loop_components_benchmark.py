@@ -157,7 +157,7 @@ def run(args):
         for name, (f, x) in cases.items():
             unrolls = args.qr_unroll if name == "control_step" or name.startswith("pinv_") else args.qr_unroll[:1]
             for unroll in unrolls:
-                TSID.HOUSEHOLDER_UNROLL = True if unroll == 0 else unroll  # read when _time traces f
+                TSID.HOUSEHOLDER_UNROLL = unroll  # read when _time traces f
                 try:
                     t_compile, t = _time(jax.vmap(_repeat(f)), x)
                     row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile, ms_per_call=1e3 * t,

@@ -157,9 +157,12 @@ def main(argv=None):
         r = QT.qp_tsid(M, h, Jc, Jdn, jnp.ones(2, bool), n, iters=args.iters, **kw)
         return r.tau, r.qp.status
 
-    def solve(p):  # as in the controller: iterations on the torque-parametrized null space
-        r = QP.solve_qp(p.H, p.g, p.A, p.b, p.C, p.d, iters=args.iters, nullspace=(p.x0, p.Z),
-                        reduced_bounds=True)
+    def solve_with(p, iters, warm=None, bounds=True):  # as in the controller: the torque-parametrized
+        return QP.solve_qp(p.H, p.g, p.A, p.b, p.C, p.d, warm, iters=iters,  # null space, limits as bounds
+                           nullspace=(p.x0, p.Z), reduced_bounds=bounds)
+
+    def solve(p):
+        r = solve_with(p, args.iters)
         return r.x, r.status
 
     build_b, solve_b, step_b = jax.jit(jax.vmap(build)), jax.jit(jax.vmap(solve)), jax.jit(jax.vmap(step))
@@ -201,14 +204,14 @@ def main(argv=None):
         print(f"{B:>6} {row['solve_us_per_call']:>14.1f} {row['solve_us_per_robot']:>15.3f} "
               f"{row['step_us_per_call']:>13.1f} {row['step_us_per_robot']:>14.3f} {solved:>7.3f}  "
               + " ".join(f"{k} {v}" for k, v in counts.items() if v))
+    B = max(args.batch)
+    st_big = states(B, seed=B) if args.ablate_iters or args.warm_iters else None
+    p = build_b(st_big) if st_big is not None else None
     if args.ablate_iters:
-        B = max(args.batch)
-        p = build_b(states(B, seed=B))
         for bounds in (True, False) if args.ablate_bounds else (True,):
             part = []
             for k in sorted(set(args.ablate_iters) | {args.iters}):
-                solve_k = jax.jit(jax.vmap(lambda q, k=k, b=bounds: QP.solve_qp(
-                    q.H, q.g, q.A, q.b, q.C, q.d, iters=k, nullspace=(q.x0, q.Z), reduced_bounds=b).x))
+                solve_k = jax.jit(jax.vmap(lambda q, k=k, b=bounds: solve_with(q, k, bounds=b).x))
                 part.append(dict(batch=B, iters=k, reduced_bounds=bounds,
                                  solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats)))
                 ablation.append(part[-1])
@@ -221,17 +224,12 @@ def main(argv=None):
                       + f"; per iteration {per_iter:.1f} us per call ({per_iter / B:.4f} us per robot), "
                       f"fixed part {t0 - k0 * per_iter:.1f} us per call")
     if args.warm_iters:
-        B = max(args.batch)
-        st = states(B, seed=B)
         dt = 0.01  # one control period later
-        st2 = st.replace(joint_positions=st.joint_positions + dt * st.joint_velocities,
-                         base_position=st.base_position + dt * st.base_velocity[:, :3])
-        p_now, p_next = build_b(st), build_b(st2)
-        warm = jax.jit(jax.vmap(lambda q: QP.solve_qp(q.H, q.g, q.A, q.b, q.C, q.d, iters=args.iters,
-                                                       nullspace=(q.x0, q.Z), reduced_bounds=True).warm))(p_now)
+        p_next = build_b(st_big.replace(joint_positions=st_big.joint_positions + dt * st_big.joint_velocities,
+                                        base_position=st_big.base_position + dt * st_big.base_velocity[:, :3]))
+        warm = jax.jit(jax.vmap(lambda q: solve_with(q, args.iters).warm))(p)
         for k in args.warm_iters:
-            solve_w = jax.jit(jax.vmap(lambda q, w, k=k: QP.solve_qp(
-                q.H, q.g, q.A, q.b, q.C, q.d, w, iters=k, nullspace=(q.x0, q.Z), reduced_bounds=True).status))
+            solve_w = jax.jit(jax.vmap(lambda q, w, k=k: solve_with(q, k, w).status))
             t = _median_time(solve_w, (p_next, warm), args.repeats)
             status = np.asarray(solve_w(p_next, warm))
             warm_rows.append(dict(batch=B, iters=k, solve_us_per_call=1e6 * t, solve_us_per_robot=1e6 * t / B,

@@ -576,12 +576,12 @@ def test_householder_unroll_setting_reaches_every_new_trace(monkeypatch):
 
     a = jnp.asarray(np.random.default_rng(0).normal(size=(18, 50)))
     seen = []
-    for unroll, expect in ((1, 1), (True, 18), (4, 4), (1, 1)):
+    for unroll, expect in ((1, 1), (True, 18), (4, 4), (0, 18), (1, 1)):
         monkeypatch.setattr(T, "HOUSEHOLDER_UNROLL", unroll)
         found = _scan_unrolls(jax.make_jaxpr(lambda x: pinv(x, 1e-9))(a).jaxpr, [])
         assert found and set(found) == {expect}, (unroll, found)
         seen.append(expect)
-    assert seen == [1, 18, 4, 1]
+    assert seen == [1, 18, 4, 18, 1]
 
 
 def test_null_space_projector_is_a_projector_to_rounding_level_in_float32():

@@ -67,8 +67,8 @@ SMALL_SVD = 32
 
 #: Default ``unroll`` of :func:`householder_qr`'s two ``lax.fori_loop`` s, read when a function
 #: is traced (set it before the first call of a jitted controller): 1 keeps them loops (short
-#: compilation), ``True`` unrolls them into straight-line code (no per-iteration loop overhead
-#: on the GPU, a longer compilation), ``k`` unrolls ``k`` iterations at a time.
+#: compilation), 0 or ``True`` unrolls them into straight-line code (no per-iteration loop
+#: overhead on the GPU, a longer compilation), ``k`` unrolls ``k`` iterations at a time.
 HOUSEHOLDER_UNROLL = 1
 
 
@@ -83,6 +83,7 @@ def householder_qr(x, unroll=None):
     (default :data:`HOUSEHOLDER_UNROLL`).
     """
     unroll = HOUSEHOLDER_UNROLL if unroll is None else unroll
+    unroll = True if unroll is not True and int(unroll) == 0 else unroll  # 0: fully unrolled
     m, k = x.shape
     if m < k:
         raise ShapeError(f"householder_qr: x must have at least as many rows as columns, got {x.shape}")
