@@ -30,7 +30,9 @@ reduced problem (``reduced_bounds=False``, the solver before bounds were told ap
 ``--warm-iters K ...`` times, at the largest batch, what the closed loop pays per control step
 once running: the problems of the states one control period (10 ms) later (positions advanced
 by the velocities), each warm-started from the ``--iters`` solution of its state, solved with
-``K`` iterations; with the solved fraction for each ``K``.
+``K`` iterations; with the solved fraction for each ``K``. The whole warm-started controller
+step (model quantities, building the QP, solving it) is timed too, with the fraction of robots
+whose solution the controller uses (solved, or an accurate iterate at the iteration limit).
 
 Printed as a table (microseconds per call and per robot); ``--out`` gets the JSON with the
 device, jax version, dtype, sizes and every number, rewritten after every measurement (a run
@@ -152,10 +154,10 @@ def main(argv=None):
     sizes = QT.qp_sizes(nv, n, (QT.SURFACE, QT.SURFACE))
     states, problem, build = tsid_problems(robot, tuple(args.feet), dtype)
 
-    def step(state):
+    def step(state, warm=None, iters=args.iters):
         M, h, Jc, Jdn, kw = problem(state)
-        r = QT.qp_tsid(M, h, Jc, Jdn, jnp.ones(2, bool), n, iters=args.iters, **kw)
-        return r.tau, r.qp.status
+        r = QT.qp_tsid(M, h, Jc, Jdn, jnp.ones(2, bool), n, warm=warm, iters=iters, **kw)
+        return r.tau, r.qp.status, r.used
 
     def solve_with(p, iters, warm=None, bounds=True):  # as in the controller: the torque-parametrized
         return QP.solve_qp(p.H, p.g, p.A, p.b, p.C, p.d, warm, iters=iters,  # null space, limits as bounds
@@ -227,16 +229,26 @@ def main(argv=None):
         dt = 0.01  # one control period later
         p_next = build_b(st_big.replace(joint_positions=st_big.joint_positions + dt * st_big.joint_velocities,
                                         base_position=st_big.base_position + dt * st_big.base_velocity[:, :3]))
+        st_next = st_big.replace(joint_positions=st_big.joint_positions + dt * st_big.joint_velocities,
+                                 base_position=st_big.base_position + dt * st_big.base_velocity[:, :3])
+        p_next = build_b(st_next)
         warm = jax.jit(jax.vmap(lambda q: solve_with(q, args.iters).warm))(p)
         for k in args.warm_iters:
             solve_w = jax.jit(jax.vmap(lambda q, w, k=k: solve_with(q, k, w).status))
             t = _median_time(solve_w, (p_next, warm), args.repeats)
             status = np.asarray(solve_w(p_next, warm))
+            # the whole warm-started controller step: model quantities, building the QP, solving it
+            step_w = jax.jit(jax.vmap(lambda s, w, k=k: step(s, w, k)))
+            t_step = _median_time(step_w, (st_next, warm), args.repeats)
+            used = np.asarray(step_w(st_next, warm)[2])
             warm_rows.append(dict(batch=B, iters=k, solve_us_per_call=1e6 * t, solve_us_per_robot=1e6 * t / B,
-                                  solved_fraction=float(np.mean(status == QP.SOLVED))))
+                                  solved_fraction=float(np.mean(status == QP.SOLVED)),
+                                  step_us_per_call=1e6 * t_step, step_us_per_robot=1e6 * t_step / B,
+                                  used_fraction=float(np.mean(used))))
             report()
             print(f"batch {B}, warm-started one control period later, {k} iterations: {1e6 * t:.1f} us per call, "
-                  f"{1e6 * t / B:.3f} us per robot, solved {int(np.sum(status == QP.SOLVED))}/{B}")
+                  f"{1e6 * t / B:.3f} us per robot, solved {int(np.sum(status == QP.SOLVED))}/{B}; whole step "
+                  f"{1e6 * t_step / B:.3f} us per robot, solution used {int(np.sum(used))}/{B}")
     out = report()
     print(f"wrote {args.out}")
     return out
