@@ -90,6 +90,16 @@ def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solv
     assert {k: fast[k] for k in same} == {k: default[k] for k in same}
 
 
+def test_shipped_fast_feet_design_combines_the_capped_solver_and_the_feet_contacts():
+    designs = Path(__file__).resolve().parents[1] / "experiments" / "designs"
+    both, fast, feet = (S.normalize_design(S.load_design(str(designs / f"default_{k}.json")))
+                        for k in ("fast_feet", "fast_plant", "feet_contacts"))
+    assert (both["solver_iterations"], both["solver_ls_iterations"], both["plant_contacts"]) == (4, 8, "feet")
+    same = {k for k in fast if k not in ("name", "plant_contacts")}
+    assert {k: both[k] for k in same} == {k: fast[k] for k in same}
+    assert both["plant_contacts"] == feet["plant_contacts"] and fast["plant_contacts"] == "all"
+
+
 def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     """The shipped ``default_feet_contacts.json`` is the default study with ``plant_contacts``
     "feet": its plant collides only the soles (8 contacts instead of 16 in MJX, 64 constraint
