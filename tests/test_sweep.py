@@ -374,6 +374,22 @@ def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "sweep").rglob("*")) == before  # read, not recomputed
 
 
+def test_sweep_notebook_reads_the_shipped_h100_study(tmp_path, monkeypatch):
+    """notebooks/05_sweep_study.ipynb on the default study at full size that ships with the
+    repository (4096 rollouts, H100): it reads it without computing anything, the metric means
+    agree with its summary, and the failure breakdown adds up to every rollout."""
+    from tests.conftest import run_notebook
+
+    shipped = ROOT / "experiments" / "measured" / "h100-2026-12-22-warm-qp-study" / "study"
+    s = json.loads((shipped / "summary.json").read_text())
+    assert s["n_rollouts"] == 4096 and s["device"].startswith("NVIDIA H100")
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in shipped.iterdir())
+    monkeypatch.setenv("WBC_JAX_SWEEP", str(shipped))
+    run_notebook(ROOT / "notebooks" / "05_sweep_study.ipynb", tmp_path, monkeypatch)
+    assert not (tmp_path / "sweep").exists()
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in shipped.iterdir()) == before
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_success_counts_tsid_steps_without_a_quotient(dtype):
     """A rollout succeeds only if every TSID step passed, and the fraction is then exactly 1.0;
