@@ -120,14 +120,62 @@ def set_friction(mj_model, mu):
 SETTLE_S = 1.0  # the CoM reference rests, then moves; the metrics' window starts here
 
 
+def bent_knee_posture(mj_model, qpos, bend):
+    """``qpos`` with both legs crouched by ``bend`` rad at the knee: knee pitch ``-bend``, hip
+    pitch ``+bend / 2`` and ankle pitch ``-bend / 2`` (the iCub's hip and knee pitch axes point the
+    same way and its ankle pitch axis the other, so the feet keep their orientation), and the base
+    translated by the feet's mean displacement, so that they stand on the ground where the
+    straight-legged posture stood (the two legs of the iCub's model differ slightly: at
+    ``bend = 0.4`` each foot ends 11 um from its place). ``ModelError`` naming the culprit when a leg joint is missing,
+    ``bend`` leaves a joint's range, or the feet would turn (a model whose leg axes differ)."""
+    import mujoco
+
+    from wbc_jax.errors import ModelError
+
+    bend = float(bend)
+    if not np.isfinite(bend) or bend < 0:
+        raise ModelError(f"knee bend {bend!r}: a finite angle >= 0 (rad)")
+    q = np.array(qpos, np.float64)
+    if bend == 0:
+        return q
+    feet = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, f"{s}_foot") for s in "lr"]
+    if min(feet) < 0:
+        raise ModelError("knee bend: the model has no l_foot / r_foot bodies")
+    d = mujoco.MjData(mj_model)
+
+    def feet_poses(x):
+        d.qpos[:] = x
+        mujoco.mj_kinematics(mj_model, d)
+        return d.xpos[feet].copy(), d.xmat[feet].copy()
+
+    p0, r0 = feet_poses(q)
+    for side in "lr":
+        for joint, delta in (("hip_pitch", bend / 2), ("knee", -bend), ("ankle_pitch", -bend / 2)):
+            j = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"{side}_{joint}")
+            if j < 0:
+                raise ModelError(f"knee bend: the model has no joint {side}_{joint}")
+            a = mj_model.jnt_qposadr[j]
+            q[a] += delta
+            lo, hi = mj_model.jnt_range[j]
+            if mj_model.jnt_limited[j] and not lo <= q[a] <= hi:
+                raise ModelError(f"knee bend {bend}: {side}_{joint} at {q[a]:.3f} rad leaves its range "
+                                 f"[{lo:.3f}, {hi:.3f}]")
+    p1, r1 = feet_poses(q)
+    if np.max(np.abs(r1 - r0)) > 1e-9:
+        raise ModelError("knee bend: the feet turn with this model's hip, knee and ankle pitch axes")
+    q[:3] += (p0 - p1).mean(axis=0)  # the base is free: translating it moves both feet by as much
+    return q
+
+
 def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_error=0.0, ft_noise=0.0,
-          ft_noise_torque=None, dtype=jnp.float64, controller="analytic", friction=None):
+          ft_noise_torque=None, dtype=jnp.float64, controller="analytic", friction=None, knee_bend=0.0):
     """Everything a double-support rollout needs: ``dict(robot, plant, params, cfg, qpos0,
     centres, polygons)``; ``robot`` is the controller's model (masses scaled by
     ``1 + mass_error``), the plant keeps the true one. F/T noise std: ``ft_noise`` (N) on the
     forces and ``ft_noise_torque`` (N m; default ``ft_noise``) on the torques of every sensor.
     ``controller``: ``"analytic"`` or ``"qp"``; ``friction``: the plant's geom friction and
-    the QP controller's cone coefficient (``None``: the model's, 1.0)."""
+    the QP controller's cone coefficient (``None``: the model's, 1.0). ``knee_bend``: start and
+    hold the posture of :func:`bent_knee_posture` (0: the home posture, straight legs)."""
     import wbc_jax
     from experiments.closed_loop import LoopConfig, default_params, make_plant
 
@@ -139,7 +187,7 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
         robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + mass_error))
     robot = robot.astype(dtype)
     polys, centres = sole_polygons(robot)
-    qpos0 = robot.mj_model.key_qpos[0]
+    qpos0 = bent_knee_posture(robot.mj_model, robot.mj_model.key_qpos[0], knee_bend)
     q_des = qpos0[7:]
     cfg = LoopConfig(duration=duration, controller=controller, settle=SETTLE_S)
     ftt = ft_noise if ft_noise_torque is None else ft_noise_torque
@@ -404,7 +452,8 @@ def run(args):
     check_arguments(args)
     dtype = jnp.float32 if args.float32 else jnp.float64
     e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
-              ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction)
+              ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction,
+              knee_bend=args.knee_bend)
     e, qp_weights = apply_qp_weights(e, args)
     robot, plant, params, cfg, qpos0, centres, polys = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0",
                                                                         "centres", "polygons"))
@@ -437,6 +486,7 @@ def run(args):
         evaluation_window_s=ev["evaluation_window_s"],
         batch=batch, compile_s=t_compile, run_s=t_run, sim_seconds_per_wall_second=batch * cfg.duration / t_run,
         tsid_ok_fraction=ev["tsid_ok_fraction"], mass_error=args.mass_error, ft_noise=args.ft_noise,
+        knee_bend=args.knee_bend,
         controller_mass_kg=float(total_mass(robot)), device=jax.devices()[0].device_kind, jax=jax.__version__,
         dtype=str(jnp.dtype(dtype)),
     )
@@ -546,6 +596,8 @@ def add_arguments(ap):
     ap.add_argument("--duration", type=float, default=1.0 + 3 / 0.15 + 0.5, help="simulated seconds (default 21.5)")
     ap.add_argument("--mass-error", type=float, default=0.0, help="controller model masses scaled by 1 + this")
     ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N, and N m unless --ft-noise-torque)")
+    ap.add_argument("--knee-bend", type=float, default=0.0,
+                    help="start and hold a crouched posture: knees bent by this (rad), hips and ankles by half")
     add_actuation_arguments(ap)
     add_render_arguments(ap)
 

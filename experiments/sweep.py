@@ -13,7 +13,8 @@
      "parameters": {NAME: SPEC, ...},     # the varied parameters
      "fixed": {NAME: VALUE or {"like": NAME, "scale": s}, ...},
      "solver_iterations": 0, "solver_ls_iterations": 0,   # plant solver limits (0: the model's)
-     "plant_contacts": "all" | "feet"}   # "feet": the plant collides only the soles (double support)
+     "plant_contacts": "all" | "feet",   # "feet": the plant collides only the soles (double support)
+     "knee_bend": 0.0}                   # rad: start and hold a crouched posture (double support)
 
 ``NAME`` is a parameter of :data:`experiments.sweep_loop.PARAMETERS` (gains, CoM reference,
 controller-model mass and CoM errors, friction, pushes, table height, F/T noise and bias, motor
@@ -122,7 +123,7 @@ DEFAULT_DESIGN = {
 
 DESIGN_KEYS = {"name", "experiment", "actuation", "duration", "settle", "dtype", "seed", "kind", "size", "parameters",
                "fixed", "true_motor_seed", "true_motor_spread", "robot", "plots", "solver_iterations",
-               "solver_ls_iterations", "plant_contacts"}
+               "solver_ls_iterations", "plant_contacts", "knee_bend"}
 
 
 def _errors():
@@ -211,6 +212,13 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
     if d["plant_contacts"] == "feet" and d["experiment"] != "double_support":
         raise E.DesignError(f"plant_contacts 'feet' is for double_support; {d['experiment']} needs the arms' "
                             "contacts with the table")
+    bend = design.get("knee_bend", 0.0)
+    if isinstance(bend, bool) or not isinstance(bend, (int, float)) or not np.isfinite(bend) or bend < 0:
+        raise E.DesignError(f"knee_bend {bend!r}: an angle >= 0 in rad (0: the home posture, straight legs)")
+    if bend:  # (absent when 0: the designs written before it keep their hash)
+        if d["experiment"] != "double_support":
+            raise E.DesignError(f"knee_bend is for double_support; {d['experiment']} starts from its own posture")
+        d["knee_bend"] = float(bend)
     if duration is not None:
         d["duration"] = float(duration)
     if d["experiment"] not in ("double_support", "four_contacts"):
@@ -519,13 +527,28 @@ def default_chunk(size, n_dev, platform):
 _CACHE = {}
 
 
+def check_knee_bend(d):
+    """``DesignError`` before anything is written when the design's ``knee_bend`` does not fit
+    its robot (a leg joint pushed out of its range, or leg axes other than the iCub's)."""
+    import wbc_jax
+    from experiments.double_support import bent_knee_posture
+    from wbc_jax.errors import DesignError, ModelError
+
+    m = wbc_jax.load_robot(d["robot"], scene="flat").mj_model
+    try:
+        bent_knee_posture(m, m.key_qpos[0], d["knee_bend"])
+    except ModelError as e:
+        raise DesignError(f"knee_bend {d['knee_bend']}: {e}") from None
+
+
 def _base(d):
     from experiments.sweep_loop import BaseSpec, make_base
 
     spec = BaseSpec(experiment=d["experiment"], robot=d["robot"], duration=d["duration"], actuation=d["actuation"],
                     dtype=d["dtype"], true_motor_seed=d["true_motor_seed"], true_motor_spread=d["true_motor_spread"],
                     settle=d["settle"], solver_iterations=d["solver_iterations"],
-                    solver_ls_iterations=d["solver_ls_iterations"], plant_contacts=d.get("plant_contacts", "all"))
+                    solver_ls_iterations=d["solver_ls_iterations"], plant_contacts=d.get("plant_contacts", "all"),
+                    knee_bend=d.get("knee_bend", 0.0))
     key = ("base", spec)
     if key not in _CACHE:
         _CACHE[key] = make_base(spec)
@@ -698,6 +721,8 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     d = normalize_design(raw, size=size, duration=duration, robot=robot)
     table = expand_design(d)
     raw = dict(raw, size=d["size"], duration=d["duration"], robot=d["robot"])
+    if d.get("knee_bend"):
+        check_knee_bend(d)
     import jax
 
     if d["dtype"] == "float64" and not jax.config.jax_enable_x64:

@@ -131,6 +131,7 @@ class BaseSpec:
     solver_iterations: int = 0  # plant constraint-solver iteration limit (0: the model's own)
     solver_ls_iterations: int = 0  # its line-search iteration limit (0: the model's own)
     plant_contacts: str = "all"  # "feet": the plant collides only the soles with the ground
+    knee_bend: float = 0.0  # rad: start and hold the crouched posture of double_support.bent_knee_posture
 
 
 def _cast_tree(tree, dtype):
@@ -150,10 +151,15 @@ def make_base(spec: BaseSpec) -> dict:
     if spec.experiment == "double_support":
         from experiments.double_support import setup
 
-        e = setup(spec.robot, duration=spec.duration, dtype=dtype)
+        e = setup(spec.robot, duration=spec.duration, dtype=dtype, knee_bend=spec.knee_bend)
         e["arm_points"] = None
     elif spec.experiment == "four_contacts":
         from experiments.four_contacts import setup
+
+        if spec.knee_bend:
+            from wbc_jax.errors import DesignError
+
+            raise DesignError("knee_bend is for double_support")
 
         e = setup(spec.robot, duration=spec.duration, dtype=dtype)
         e["robot"] = e["robot"].astype(dtype)

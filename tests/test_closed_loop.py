@@ -107,3 +107,46 @@ def test_posture_metrics_name_the_worst_joint_and_the_limits_reached(robot):
     assert out["joints_at_limit"] == {"torso_pitch": pytest.approx(0.30)}
     still = posture_metrics(dict(q=q_des[:10], q_des=q_des[:10], t=t[:10]), np.zeros(10, bool), mj, names)
     assert still["posture_rms_error_rad"] is None and still["joints_at_limit"] == {}
+
+
+def test_bent_knee_posture_keeps_the_feet_where_they_stood(robot):
+    """The crouched posture moves only the base and the leg pitch joints (knee -b, hip and ankle
+    pitch +b/2 and -b/2), keeps both feet's world poses (forward kinematics of MuJoCo C) to the
+    legs' own asymmetry, and so the soles on the ground; a negative bend or one that leaves a joint's range is refused,
+    naming the joint."""
+    import mujoco
+
+    from experiments.double_support import bent_knee_posture
+    from wbc_jax.errors import ModelError
+
+    m = robot.mj_model
+    q0 = m.key_qpos[0].copy()
+    q = bent_knee_posture(m, q0, 0.4)
+    adr = {m.joint(j).name: m.jnt_qposadr[j] for j in range(m.njnt)}
+    expected = q0.copy()
+    for side in "lr":
+        for joint, delta in (("hip_pitch", 0.2), ("knee", -0.4), ("ankle_pitch", -0.2)):
+            expected[adr[f"{side}_{joint}"]] += delta
+    np.testing.assert_allclose(q[7:], expected[7:], atol=1e-15)
+    np.testing.assert_array_equal(q[3:7], q0[3:7])
+    assert q[2] < q0[2] - 5e-3  # the base comes down as the legs crouch
+    d0, d1 = mujoco.MjData(m), mujoco.MjData(m)
+    d0.qpos[:], d1.qpos[:] = q0, q
+    for d in (d0, d1):
+        mujoco.mj_forward(m, d)
+    feet = [m.body(f).id for f in ("l_foot", "r_foot")]
+    moved = d1.xpos[feet] - d0.xpos[feet]
+    np.testing.assert_allclose(moved.mean(axis=0), 0.0, atol=1e-12)  # the base shift is the mean
+    np.testing.assert_allclose(moved, 0.0, atol=1.2e-5)  # the legs' own difference, 21 um between them
+    np.testing.assert_allclose(d1.xmat[feet], d0.xmat[feet], atol=1e-12)
+    soles = [g for g in range(m.ngeom) if m.geom_bodyid[g] in feet and m.geom_contype[g]]
+    floor = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
+    assert len(soles) == 2 and len(floor) == 1
+    gap = [[mujoco.mj_geomDistance(m, d, g, floor[0], 0.1, None) for g in soles] for d in (d0, d1)]
+    np.testing.assert_allclose(gap[0], 0.0, atol=1e-12)  # the home posture stands on the floor
+    np.testing.assert_allclose(gap[1], 0.0, atol=1.2e-5)  # and so does the crouched one
+    np.testing.assert_array_equal(bent_knee_posture(m, q0, 0.0), q0)
+    with pytest.raises(ModelError, match="l_ankle_pitch"):
+        bent_knee_posture(m, q0, 1.4)  # the ankle's range ends at -0.61 rad
+    with pytest.raises(ModelError, match=">= 0"):
+        bent_knee_posture(m, q0, -0.1)

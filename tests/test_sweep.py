@@ -100,6 +100,24 @@ def test_shipped_fast_feet_design_combines_the_capped_solver_and_the_feet_contac
     assert both["plant_contacts"] == feet["plant_contacts"] and fast["plant_contacts"] == "all"
 
 
+def test_bent_knees_design_is_the_default_study_from_the_crouched_posture():
+    """``default_bent_knees.json`` is the default study with ``knee_bend`` 0.4: its base starts
+    from, and its posture task holds, the posture of ``bent_knee_posture``; a design without the
+    key keeps the hash it had before the key existed (no ``knee_bend`` in its normalized form)."""
+    from experiments.double_support import bent_knee_posture
+    from experiments.sweep_loop import BaseSpec, make_base
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_bent_knees.json"
+    bent, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
+    assert bent["knee_bend"] == 0.4 and "knee_bend" not in default
+    assert {k: bent[k] for k in default if k != "name"} == {k: default[k] for k in default if k != "name"}
+    assert S.design_hash(bent) != S.design_hash(default)
+    e = make_base(BaseSpec(duration=1.5, dtype="float64", knee_bend=0.4))
+    m = e["plant"].mj_model
+    np.testing.assert_array_equal(e["qpos0"], bent_knee_posture(m, m.key_qpos[0], 0.4))
+    np.testing.assert_allclose(np.asarray(e["params"].q_des), e["qpos0"][7:])
+
+
 def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     """The shipped ``default_feet_contacts.json`` is the default study with ``plant_contacts``
     "feet": its plant collides only the soles (8 contacts instead of 16 in MJX, 64 constraint
@@ -159,6 +177,11 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     ({"experiment": "four_contacts", "parameters": {"mass_error": [0.1]}, "plant_contacts": "feet"}, 1, DesignError,
      "needs the arms"),
     ({"kind": "random", "parameters": {"com_omega": {"loguniform": [0.0, 2.0]}}}, 3, DesignError, "com_omega"),
+    ({"parameters": {"mass_error": [0.1]}, "knee_bend": -0.1}, 1, DesignError, "knee_bend"),
+    ({"parameters": {"mass_error": [0.1]}, "knee_bend": "0.4"}, 1, DesignError, "knee_bend"),
+    ({"experiment": "four_contacts", "parameters": {"mass_error": [0.1]}, "knee_bend": 0.4}, 1, DesignError,
+     "knee_bend is for double_support"),
+    ({"parameters": {"mass_error": [0.1]}, "knee_bend": 1.4}, 1, DesignError, "l_ankle_pitch"),
 ])
 def test_bad_designs_are_refused(design, size, error, match, tmp_path):
     with pytest.raises(error, match=match):
