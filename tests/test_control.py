@@ -808,3 +808,28 @@ def test_check_task_set(icub):
         check_task_set(full, icub, posture_joints=31)
     with pytest.raises(UnknownNameError, match="sole side"):
         foot_contact_frames(icub, None, "middle")
+
+
+@pytest.mark.parametrize("name", ["a", "b"])
+def test_cpu_float32_pseudo_inverse_is_finite_where_lapack_gesdd_gave_nan(name):
+    """Two 32 x 50 float32 posture-level matrices ``P = A N`` of closed-loop steps of the iCub
+    (double support, motor actuation, F/T noise of 1.7 N; ``b`` from the crouched posture of
+    ``--knee-bend 0.4``), on which LAPACK's divide-and-conquer ``sgesdd`` (``jnp.linalg.svd``)
+    returned NaN singular vectors on this CPU and the step fell back to its gravity torque. The
+    TSID's SVD (``sgesvd`` on the CPU) gives ``pinv`` and ``pinv_and_projector`` equal to numpy's
+    float64 ones, with the TSID's own cut-off, to float32 accuracy."""
+    from pathlib import Path
+
+    a = np.load(Path(__file__).parent / "data" / f"gesdd_nan_posture_{name}.npy")
+    assert a.shape == (32, 50) and a.dtype == np.float32 and np.all(np.isfinite(a))
+    cutoff = default_rcond(jnp.float32) * np.sqrt(32.0)  # rcond * ||[0 I]||_F, as the TSID's posture level
+    u, s, vh = np.linalg.svd(a.astype(np.float64), full_matrices=False)
+    k = s > cutoff
+    assert k.sum() == 20 and s[k].min() > 1e3 * s[~k].max()  # a clear rank: the reference is well defined
+    ref_p, ref_proj = (vh[k].T / s[k]) @ u[:, k].T, vh[k].T @ vh[k]
+    p, proj = jax.jit(pinv_and_projector)(jnp.asarray(a), jnp.float32(cutoff))
+    p1 = jax.jit(pinv)(jnp.asarray(a), jnp.float32(cutoff))
+    for got, ref in ((p, ref_p), (p1, ref_p), (proj, ref_proj)):
+        got = np.asarray(got)
+        assert got.dtype == np.float32 and np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, ref, atol=2e-5 * np.abs(ref).max())

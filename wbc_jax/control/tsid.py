@@ -126,17 +126,32 @@ def thin_svd_by_qr(a, unroll=None):
     return Q @ u, s, vh
 
 
+def _lapack_svd(x):
+    """The CPU's thin SVD. float32: LAPACK's ``gesvd`` (``SvdAlgorithm.QR``), not the
+    divide-and-conquer ``gesdd`` that ``jnp.linalg.svd`` calls: on finite, well-scaled 32 x 50
+    posture-level matrices of closed-loop steps, float32 ``gesdd`` returned NaN singular vectors
+    (about one control step in a few hundred; ``tests/data/gesdd_nan_*.npy``), where ``gesvd``
+    is finite and costs about as much at these sizes. float64: ``gesdd``."""
+    if x.dtype == jnp.float32:
+        return tuple(jax.lax.linalg.svd(x, full_matrices=False, algorithm=jax.lax.linalg.SvdAlgorithm.QR))
+    return tuple(jnp.linalg.svd(x, full_matrices=False))
+
+
 def _thin_svd(a):
     """``u, s, vh`` of ``a`` (r, n), thin. On the CPU (LAPACK, one matrix after another
-    anyway) and for matrices of at most :data:`SMALL_SVD` a side: ``jnp.linalg.svd``. Elsewhere
-    (GPU) a larger matrix goes through :func:`thin_svd_by_qr`, so that a vmapped controller
-    stays batched; on the CPU that detour would cost a quarter of the closed loop's speed."""
+    anyway): :func:`_lapack_svd`. Elsewhere (GPU): ``jnp.linalg.svd`` for matrices of at most
+    :data:`SMALL_SVD` a side, and for a larger one :func:`thin_svd_by_qr`, so that a vmapped
+    controller stays batched; on the CPU that detour would cost a quarter of the closed loop's
+    speed."""
     r, n = a.shape
-    if max(r, n) <= SMALL_SVD or min(r, n) == 0:
+    if min(r, n) == 0:
         return jnp.linalg.svd(a, full_matrices=False)
-    unroll = HOUSEHOLDER_UNROLL  # read now: a fresh branch function, so no cached trace keeps an old value
-    return jax.lax.platform_dependent(a, cpu=lambda x: tuple(jnp.linalg.svd(x, full_matrices=False)),
-                                      default=lambda x: thin_svd_by_qr(x, unroll))
+    if max(r, n) <= SMALL_SVD:
+        gpu = lambda x: tuple(jnp.linalg.svd(x, full_matrices=False))  # noqa: E731
+    else:
+        unroll = HOUSEHOLDER_UNROLL  # read now: a fresh branch function, so no cached trace keeps an old value
+        gpu = lambda x: thin_svd_by_qr(x, unroll)  # noqa: E731
+    return jax.lax.platform_dependent(a, cpu=_lapack_svd, default=gpu)
 
 
 @jax.custom_jvp
