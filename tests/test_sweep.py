@@ -81,6 +81,15 @@ def test_default_design_and_grid_counts():
     assert t["friction"].shape == (5,) and np.all((t["friction"] >= 0.5) & (t["friction"] <= 1.0))
 
 
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "experiments" / "designs").glob("*.json")),
+                         ids=lambda p: p.stem)
+def test_every_shipped_design_is_valid_and_expands_to_its_size(path):
+    d = S.normalize_design(S.load_design(str(path)))
+    table = S.expand_design(d)
+    assert d["size"] == 4096 and all(len(v) == 4096 for v in table.values())
+    assert set(d["parameters"]) <= set(table) and d["experiment"] == "double_support"
+
+
 def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solver():
     path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_fast_plant.json"
     fast, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
