@@ -160,7 +160,6 @@ def make_base(spec: BaseSpec) -> dict:
             from wbc_jax.errors import DesignError
 
             raise DesignError("knee_bend is for double_support")
-
         e = setup(spec.robot, duration=spec.duration, dtype=dtype)
         e["robot"] = e["robot"].astype(dtype)
     else:
