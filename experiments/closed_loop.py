@@ -68,6 +68,9 @@ class LoopConfig:
     arms: bool = False  # the four-contact task set (forearm contacts on a table)
     controller: str = "analytic"  # "analytic" (eq. 8-17) or "qp" (wbc_jax.control.qp_tsid)
     qp_iters: int = 25  # interior-point iterations of the QP controller per control step
+    # QP controller: joint-acceleration bounds that stop every joint JOINT_LIMIT_MARGIN inside
+    # its range within this horizon (s; 0: none; qp_tsid.joint_limit_acceleration_bounds)
+    qp_joint_limits: float = 0.0
 
     @property
     def substeps(self) -> int:
@@ -76,6 +79,25 @@ class LoopConfig:
     @property
     def n_control(self) -> int:
         return int(round(self.duration / self.control_dt))
+
+
+#: How far inside its range (rad) the QP controller's joint-limit bounds stop a joint: the
+#: metrics count a joint within 1e-3 rad of a limit as at it.
+JOINT_LIMIT_MARGIN = 0.02
+
+
+def joint_ranges(robot, margin=0.0):
+    """``(q_min, q_max)`` (n,) of the robot's joints from its MuJoCo model, each shrunk by
+    ``margin`` (``-inf, inf`` for an unlimited joint; a range narrower than ``2 margin`` is
+    shrunk to its middle)."""
+    m = robot.mj_model
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in robot.joint_names]
+    r = np.asarray(m.jnt_range[ids], np.float64)
+    limited = np.asarray(m.jnt_limited[ids], bool) & (r[:, 0] < r[:, 1])
+    mid = r.mean(1)
+    lo = np.where(limited, np.minimum(r[:, 0] + margin, mid), -np.inf)
+    hi = np.where(limited, np.maximum(r[:, 1] - margin, mid), np.inf)
+    return lo, hi
 
 
 @dataclasses.dataclass(frozen=True)
@@ -481,6 +503,15 @@ def arm_joint_masks(robot):
                      for s in SIDES])
 
 
+def _joint_acc_bounds(robot, cfg, state, dtype):
+    """The QP controller's joint-limit bounds of ``cfg.qp_joint_limits`` (``None``: off)."""
+    if not cfg.qp_joint_limits:
+        return None
+    lo, hi = (jnp.asarray(x, dtype) for x in joint_ranges(robot, JOINT_LIMIT_MARGIN))
+    return QPT.joint_limit_acceleration_bounds(state.joint_positions, state.joint_velocities, lo, hi,
+                                               jnp.asarray(cfg.qp_joint_limits, dtype))
+
+
 def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: LoopConfig, state, t, fsm_state, com0,
             skin, q_hold=None):
     """One controller step: joint torques (n,), next FSM state, and a log dict (``com``,
@@ -576,7 +607,8 @@ def control(robot, sole_centres, arm_points, params: ControllerParams, cfg: Loop
                           com=q["com"], f_grav=f_grav, hdot_star=hdot_star, qdd_star=qdd_star,
                           tau_max=jnp.asarray(QPT.torque_limits(robot), dtype), mu=params.friction,
                           f_min=params.qp_f_min, cop_margin=params.qp_cop_margin, contact_weights=weights,
-                          wrench_des=w_d, weights=params.qp_weights, warm=warm, iters=cfg.qp_iters)
+                          wrench_des=w_d, weights=params.qp_weights, warm=warm, iters=cfg.qp_iters,
+                          joint_acc_bounds=_joint_acc_bounds(robot, cfg, state, dtype))
         log = dict(com=q["com"], com_des=xd, fsm=fsm_state, tsid_ok=res.ok, dist_ok=dist.ok, contact_points=points,
                    q_des=q_des, f_star=res.f.reshape(nc, 6), qp_status=res.qp.status, qp_used=res.used,
                    qp_primal_residual=res.qp.primal_residual)
@@ -611,7 +643,7 @@ def initial_hold(robot, cfg: LoopConfig, q0):
     if cfg.controller != "qp":
         return q0
     dtype = jnp.asarray(q0).dtype
-    sz = QPT.qp_sizes(robot.nv, robot.n_joints, _qp_kinds(cfg))
+    sz = QPT.qp_sizes(robot.nv, robot.n_joints, _qp_kinds(cfg), joint_acc_bounds=bool(cfg.qp_joint_limits))
     return q0, QP.cold_start(sz["n"], sz["m"], dtype)
 
 

@@ -206,6 +206,16 @@ def check_arguments(args):
     metrics (the command line reports it as a usage error)."""
     check_duration(args.duration)
     qp_weights_from_args(args)
+    bend = getattr(args, "knee_bend", 0.0)
+    if bend:
+        import wbc_jax
+        from wbc_jax.errors import ModelError
+
+        try:
+            m = wbc_jax.load_robot(args.robot, scene="flat").mj_model
+            bent_knee_posture(m, m.key_qpos[0], bend)
+        except ModelError as e:
+            raise ValueError(f"--knee-bend {bend}: {e}") from None
 
 
 def qp_weights_from_args(args):
@@ -226,6 +236,13 @@ def qp_weights_from_args(args):
         if getattr(args, "controller", "analytic") != "qp":
             raise ValueError(f"--qp-iters sets the QP controller's iterations: it needs --controller qp, got {iters}")
         check_qp_iters(iters)
+    horizon = getattr(args, "qp_joint_limits", None)
+    if horizon is not None:
+        if getattr(args, "controller", "analytic") != "qp":
+            raise ValueError(f"--qp-joint-limits bounds the QP controller's accelerations: it needs --controller qp, "
+                             f"got {horizon}")
+        if not np.isfinite(horizon) or horizon <= 0:
+            raise ValueError(f"--qp-joint-limits must be a horizon > 0 in seconds, got {horizon}")
     names = [f.name for f in dataclasses.fields(QPTSIDWeights)]
     out = {}
     for item in items:
@@ -266,7 +283,7 @@ def with_qp_iters(e, iters):
 
 def apply_qp_weights(e, args):
     """``e`` (a :func:`setup` dict) with the ``--qp-weight`` options in its parameters and
-    ``--qp-iters`` in its loop configuration, and the full set of weights for the metrics
+    ``--qp-iters`` and ``--qp-joint-limits`` in its loop configuration, and the full set of weights for the metrics
     (``None`` with the analytic controller)."""
     import dataclasses
 
@@ -277,6 +294,9 @@ def apply_qp_weights(e, args):
     p = e["params"]
     w = QPTSIDWeights.create(p.q_des.dtype, **qp_weights_from_args(args))
     e = with_qp_iters(dict(e, params=dataclasses.replace(p, qp_weights=w)), getattr(args, "qp_iters", None))
+    horizon = getattr(args, "qp_joint_limits", None)
+    if horizon is not None:
+        e = dict(e, cfg=dataclasses.replace(e["cfg"], qp_joint_limits=float(horizon)))
     return e, {f.name: float(getattr(w, f.name)) for f in dataclasses.fields(w)}
 
 
@@ -494,7 +514,8 @@ def run(args):
                    **{k: v for k, v in ev.items() if k not in metrics}, **extra)
     mu = float(params.friction)
     metrics.update(controller=args.controller, qp_weights=qp_weights,
-                   qp_iters=cfg.qp_iters if args.controller == "qp" else None, friction=mu,
+                   qp_iters=cfg.qp_iters if args.controller == "qp" else None,
+                   qp_joint_limits=cfg.qp_joint_limits if args.controller == "qp" else None, friction=mu,
                    **contact_quality(logs, polys, centres, mu),
                    **posture_metrics(logs, evaluation_window(t, cfg), plant.mj_model, robot.joint_names))
     write_report(out / "metrics.json", metrics)
@@ -581,6 +602,9 @@ def add_actuation_arguments(ap):
     ap.add_argument("--qp-iters", type=int, default=None,
                     help="interior-point iterations of the QP controller per control step, warm-started from "
                          "the previous step (default 25); needs --controller qp")
+    ap.add_argument("--qp-joint-limits", type=float, default=None, metavar="HORIZON",
+                    help="joint-acceleration bounds in the QP that stop every joint 0.02 rad inside its range "
+                         "within HORIZON s (e.g. 0.1); needs --controller qp")
 
 
 def add_render_arguments(ap):

@@ -150,3 +150,37 @@ def test_bent_knee_posture_keeps_the_feet_where_they_stood(robot):
         bent_knee_posture(m, q0, 1.4)  # the ankle's range ends at -0.61 rad
     with pytest.raises(ModelError, match=">= 0"):
         bent_knee_posture(m, q0, -0.1)
+
+
+def test_qp_joint_limit_bounds_come_from_the_model_ranges_shrunk_by_the_margin(robot):
+    """``LoopConfig(qp_joint_limits=T)``: bounds on each joint's acceleration that stop it
+    ``JOINT_LIMIT_MARGIN`` inside its MuJoCo range within ``T`` s under constant acceleration
+    (checked by integrating that acceleration), off by default; the cold-start warm start of the
+    loop has the ``2 n`` extra rows."""
+    import jax.numpy as jnp
+
+    from experiments.closed_loop import (JOINT_LIMIT_MARGIN, LoopConfig, _joint_acc_bounds, initial_hold,
+                                         joint_ranges)
+
+    m, names = robot.mj_model, list(robot.joint_names)
+    r = np.array([m.jnt_range[m.joint(k).id] for k in names])
+    lo, hi = joint_ranges(robot, JOINT_LIMIT_MARGIN)
+    np.testing.assert_allclose(lo, r[:, 0] + JOINT_LIMIT_MARGIN)
+    np.testing.assert_allclose(hi, r[:, 1] - JOINT_LIMIT_MARGIN)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(lo, hi)
+    qd = rng.normal(size=len(names))
+    state = wbc_jax.RobotState(base_position=jnp.zeros(3), base_quaternion=jnp.array([1.0, 0, 0, 0]),
+                               joint_positions=jnp.asarray(q), base_velocity=jnp.zeros(6),
+                               joint_velocities=jnp.asarray(qd))
+    assert _joint_acc_bounds(robot, LoopConfig(controller="qp"), state, jnp.float64) is None
+    T = 0.1
+    a_lo, a_hi = (np.asarray(x) for x in _joint_acc_bounds(robot, LoopConfig(controller="qp", qp_joint_limits=T),
+                                                            state, jnp.float64))
+    np.testing.assert_allclose(q + qd * T + 0.5 * a_hi * T * T, hi, atol=1e-12)  # lands on the shrunk limit
+    land_lo = q + qd * T + 0.5 * a_lo * T * T
+    np.testing.assert_allclose(land_lo[a_lo < a_hi], lo[a_lo < a_hi], atol=1e-12)
+    n = len(names)
+    _, w0 = initial_hold(robot, LoopConfig(controller="qp"), jnp.zeros(n))
+    _, w1 = initial_hold(robot, LoopConfig(controller="qp", qp_joint_limits=T), jnp.zeros(n))
+    assert w1.z.shape[0] == w0.z.shape[0] + 2 * n
