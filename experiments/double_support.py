@@ -126,8 +126,9 @@ def bent_knee_posture(mj_model, qpos, bend):
     same way and its ankle pitch axis the other, so the feet keep their orientation), and the base
     translated by the feet's mean displacement, so that they stand on the ground where the
     straight-legged posture stood (the two legs of the iCub's model differ slightly: at
-    ``bend = 0.4`` each foot ends 11 um from its place). ``ModelError`` naming the culprit when a leg joint is missing,
-    ``bend`` leaves a joint's range, or the feet would turn (a model whose leg axes differ)."""
+    ``bend = 0.4`` each foot ends 11 um from its place). ``ModelError`` naming the culprit when
+    a leg joint is missing, ``bend`` leaves a joint's range, or the feet would turn (a model
+    whose leg axes differ)."""
     import mujoco
 
     from wbc_jax.errors import ModelError
@@ -283,8 +284,8 @@ def with_qp_iters(e, iters):
 
 def apply_qp_weights(e, args):
     """``e`` (a :func:`setup` dict) with the ``--qp-weight`` options in its parameters and
-    ``--qp-iters`` and ``--qp-joint-limits`` in its loop configuration, and the full set of weights for the metrics
-    (``None`` with the analytic controller)."""
+    ``--qp-iters`` and ``--qp-joint-limits`` in its loop configuration, and the full set of
+    weights for the metrics (``None`` with the analytic controller)."""
     import dataclasses
 
     from wbc_jax.control.qp_tsid import QPTSIDWeights
