@@ -63,15 +63,25 @@ def _setup(args):
 
 
 def run(args):
+    """The benchmark of the module doc, with ``HOUSEHOLDER_UNROLL`` set to ``args.qr_unroll``
+    for its duration (restored afterwards, also on an error)."""
+    from wbc_jax.control import tsid as TSID
+
+    before = TSID.HOUSEHOLDER_UNROLL
+    TSID.HOUSEHOLDER_UNROLL = getattr(args, "qr_unroll", 1)
+    try:
+        return _run(args, TSID.HOUSEHOLDER_UNROLL)
+    finally:
+        TSID.HOUSEHOLDER_UNROLL = before
+
+
+def _run(args, qr_unroll):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     from experiments.closed_loop import compile_and_run, rollout
     from experiments.double_support import with_qp_iters
     from wbc_jax.control import qp as QP
-    from wbc_jax.control import tsid as TSID
 
-    qr_unroll = getattr(args, "qr_unroll", 1)
-    TSID.HOUSEHOLDER_UNROLL = qr_unroll
     e, params_for = _setup(args)
     e = with_qp_iters(e, args.qp_iters)
     cfg = e["cfg"]

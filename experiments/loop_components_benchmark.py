@@ -159,20 +159,23 @@ def run(args):
             for unroll in unrolls:
                 TSID.HOUSEHOLDER_UNROLL = unroll  # read when _time traces f
                 try:
-                    t_compile, t = _time(jax.vmap(_repeat(f)), x)
-                    row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile, ms_per_call=1e3 * t,
-                               us_per_robot=1e6 * t / batch)
-                except Exception as e:  # an algorithm the backend lacks
-                    row = dict(batch=batch, case=name, qr_unroll=unroll, error=f"{type(e).__name__}: {str(e)[:200]}")
-                if args.cost_analysis and "error" not in row:
                     try:
-                        ca = jax.jit(jax.vmap(f)).lower(x).compile().cost_analysis()
-                        ca = (ca[0] if isinstance(ca, (list, tuple)) else ca) or {}
-                        row.update(xla_flops_per_robot=float(ca.get("flops", np.nan)) / batch,
-                                   xla_bytes_per_robot=float(ca.get("bytes accessed", np.nan)) / batch)
-                    except Exception as e:  # the timing stands; say why the estimate is missing
-                        row["xla_error"] = f"{type(e).__name__}: {str(e)[:200]}"
-                TSID.HOUSEHOLDER_UNROLL = unroll0
+                        t_compile, t = _time(jax.vmap(_repeat(f)), x)
+                        row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile,
+                                   ms_per_call=1e3 * t, us_per_robot=1e6 * t / batch)
+                    except Exception as e:  # an algorithm the backend lacks
+                        row = dict(batch=batch, case=name, qr_unroll=unroll,
+                                   error=f"{type(e).__name__}: {str(e)[:200]}")
+                    if args.cost_analysis and "error" not in row:
+                        try:
+                            ca = jax.jit(jax.vmap(f)).lower(x).compile().cost_analysis()
+                            ca = (ca[0] if isinstance(ca, (list, tuple)) else ca) or {}
+                            row.update(xla_flops_per_robot=float(ca.get("flops", np.nan)) / batch,
+                                       xla_bytes_per_robot=float(ca.get("bytes accessed", np.nan)) / batch)
+                        except Exception as e:  # the timing stands; say why the estimate is missing
+                            row["xla_error"] = f"{type(e).__name__}: {str(e)[:200]}"
+                finally:  # also when interrupted: the module setting is not left changed
+                    TSID.HOUSEHOLDER_UNROLL = unroll0
                 rows.append(row)
                 msg = (f"{row['ms_per_call']:10.3f} ms/call {row['us_per_robot']:10.2f} us/robot"
                        if "error" not in row else row["error"][:80])
