@@ -1,7 +1,8 @@
 """Closed-loop whole-body control of the iCub in MJX: the plant, the sensors, the controller.
 
 * **Plant**: MJX stepping the generated iCub scene at ``sim_dt`` (1 kHz by default), with its
-  own (true) model, contacts and joint damping.
+  own (true) model, contacts and joint damping; MJX's JAX implementation, or MuJoCo Warp
+  (:data:`PLANT_IMPLS`, ``make_plant(m, "warp")``).
 * **Sensors** (all the controller sees): joint encoders, the base pose and velocity (what the
   IMU-based base estimator of a real iCub provides; taken from the plant here), the six F/T
   sensors (MuJoCo force/torque sensors, URDF convention, optional noise and bias) and the
@@ -399,22 +400,104 @@ def make_motor_actuation(robot, plant: Plant, cfg: LoopConfig, controller_coeffi
                           jnp.asarray(1.0 if plant_acceleration else 0.0, dtype), contacts, arm_contacts)
 
 
+#: MJX implementations of the plant (``mjx.put_model(..., impl=...)``): ``"jax"`` (MJX's JAX
+#: implementation, any backend, float32 or float64) and ``"warp"`` (MuJoCo Warp through MJX's FFI,
+#: float32; NVIDIA GPUs, or the CPU through Warp's own compiler; needs the ``warp-lang`` package,
+#: the ``warp`` extra).
+PLANT_IMPLS = ("jax", "warp")
+
+
+def warp_unavailable() -> str | None:
+    """Why the ``"warp"`` plant cannot be built here (``None``: it can)."""
+    try:
+        import warp  # noqa: F401
+    except ImportError as e:
+        return (f"the warp plant needs the warp-lang package (pip install 'wbc-jax[warp]'): {e}")
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class Plant:
-    """The simulated robot: an MJX model of a generated scene, and what its sensors are."""
+    """The simulated robot: an MJX model of a generated scene, and what its sensors are.
+
+    ``impl`` is the MJX implementation that steps it (:data:`PLANT_IMPLS`). A ``"warp"`` plant
+    keeps every world's contacts in one pool shared by the worlds of a ``vmap``: its data are
+    sized for ``worlds`` rollouts per vmapped call (:func:`plant_for_worlds`), ``contacts`` and
+    ``constraints`` per world (twice the JAX implementation's static counts). A rollout that
+    would have needed more sets MuJoCo Warp's overflow flag, which the rollout logs as
+    ``plant_overflow``."""
 
     mjx_model: object
     mj_model: object
     foot_geoms: tuple  # geom ids of the two sole boxes
     arm_geoms: tuple  # per arm (l, r): geom ids of the forearm and hand capsules
     sole_sites: tuple  # site ids of l_sole_contact, r_sole_contact
+    impl: str = "jax"
+    worlds: int = 1  # warp: rollouts per vmapped plant call the data are sized for
+    contacts: int = 0  # warp: contacts per world
+    constraints: int = 0  # warp: constraint rows per world
 
 
-def make_plant(mj_model) -> Plant:
+def _static_sizes(mj_model):
+    """Contacts and constraint rows per world of MJX's JAX implementation (static: every
+    possible contact of every colliding geom pair, every limited joint)."""
+    d = mjx.make_data(mjx.put_model(mj_model, impl="jax"))
+    return int(d._impl.contact.dist.shape[0]), int(d._impl.efc_J.shape[0])
+
+
+def make_plant(mj_model, impl: str = "jax", worlds: int = 1) -> Plant:
+    if impl not in PLANT_IMPLS:
+        raise ValueError(f"plant impl {impl!r}: one of {', '.join(PLANT_IMPLS)}")
     gid = lambda n: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
     sites = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, f) for f in FEET)
     arms = tuple((gid(f"{s}_forearm_capsule"), gid(f"{s}_hand_capsule")) for s in SIDES)
-    return Plant(mjx.put_model(mj_model), mj_model, (gid("l_sole_box"), gid("r_sole_box")), arms, np.asarray(sites))
+    feet = (gid("l_sole_box"), gid("r_sole_box"))
+    if impl == "jax":
+        return Plant(mjx.put_model(mj_model, impl="jax"), mj_model, feet, arms, np.asarray(sites))
+    why = warp_unavailable()
+    if why:
+        raise RuntimeError(why)
+    import warp
+
+    # warnings (overflows, say) stay; no banner and no line per kernel module loaded
+    warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
+    ncon, nefc = _static_sizes(mj_model)
+    # MuJoCo Warp's collision functions can write more candidate contacts than MuJoCo's (a box
+    # on a plane: seen 8 where MJX's JAX implementation has 4), so twice the static counts
+    plant = Plant(mjx.put_model(mj_model, impl="warp"), mj_model, feet, arms, np.asarray(sites), impl="warp",
+                  contacts=max(2 * ncon, 1), constraints=max(2 * nefc, 1))
+    return plant_for_worlds(plant, worlds)
+
+
+def plant_for_worlds(plant: Plant, worlds: int) -> Plant:
+    """``plant`` with its data sized for ``worlds`` rollouts per vmapped call (``"warp"``; the
+    ``"jax"`` plant needs no sizing and is returned as it is)."""
+    if plant.impl != "warp":
+        return plant
+    if int(worlds) < 1:
+        raise ValueError(f"worlds must be at least 1, got {worlds}")
+    return dataclasses.replace(plant, worlds=int(worlds))
+
+
+def plant_data(plant: Plant):
+    """The plant's initial ``mjx.Data`` (one world; ``qpos`` the model's ``qpos0``)."""
+    if plant.impl == "warp":
+        return mjx.make_data(plant.mj_model, impl="warp", naconmax=plant.contacts * plant.worlds,
+                             njmax=plant.constraints)
+    return mjx.make_data(plant.mjx_model)
+
+
+def plant_overflow(plant: Plant, d):
+    """() bool: the step of ``d`` ran out of contact or constraint slots (``"warp"``; always
+    False for ``"jax"``, whose slots are static). MuJoCo Warp's overflow flags also say when
+    its solver stopped at its iteration limit; that is a solver setting (``solver_iterations``),
+    not lost physics, and is not counted."""
+    if plant.impl == "warp":
+        from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+        slots = int(OverflowType.ALL) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+        return jnp.any((d._impl.overflow & slots) != 0)
+    return jnp.zeros((), bool)
 
 
 def feet_only_contacts(plant: Plant) -> Plant:
@@ -429,7 +512,7 @@ def feet_only_contacts(plant: Plant) -> Plant:
             if g >= 0:
                 m.geom_contype[g] = 0
                 m.geom_conaffinity[g] = 0
-    return make_plant(m)
+    return make_plant(m, plant.impl, plant.worlds)
 
 
 def contact_wrenches(plant: Plant, d, groups):
@@ -438,6 +521,8 @@ def contact_wrenches(plant: Plant, d, groups):
 
     All contacts at once: MJX's contact layout (constraint addresses, dimensions) is static, so
     the forces of each contact dimension are one gather, and each group's total one product."""
+    if plant.impl == "warp":
+        return _body_wrenches(plant, d, groups)
     m = plant.mjx_model
     con = d._impl.contact
     dtype = d.qpos.dtype
@@ -453,6 +538,27 @@ def contact_wrenches(plant: Plant, d, groups):
     sign = jnp.stack([jnp.where(jnp.isin(g2, jnp.asarray(g)), 1.0, jnp.where(jnp.isin(g1, jnp.asarray(g)), -1.0, 0.0))
                       for g in groups]).astype(dtype)
     return sign @ w
+
+
+def _body_wrenches(plant: Plant, d, groups):
+    """:func:`contact_wrenches` from the external wrenches on the geoms' bodies (``cfrc_ext``,
+    which the F/T sensors make MuJoCo compute): the warp plant's contacts sit in a pool shared by
+    the worlds of a vmap, its bodies' wrenches are per world. The same as the contact sum when
+    the group's bodies touch nothing else and get no applied wrench (the soles and the arms'
+    capsules; the pushes act on the base)."""
+    m = plant.mj_model
+    cfrc = d._impl.cfrc_ext  # per body: [torque; force] about the tree's subtree CoM, world axes
+    out = []
+    for grp in groups:
+        bodies = np.unique([int(m.geom_bodyid[g]) for g in grp if g >= 0]).astype(np.int32)
+        if bodies.size == 0:
+            out.append(jnp.zeros(6, d.qpos.dtype))
+            continue
+        c = cfrc[bodies]
+        f = c[:, 3:]
+        tau = c[:, :3] + jnp.cross(d.subtree_com[np.asarray(m.body_rootid)[bodies]], f)
+        out.append(jnp.concatenate([f.sum(0), tau.sum(0)]))
+    return jnp.stack(out)
 
 
 SKIN_THRESHOLD_N = 0.1
@@ -689,7 +795,9 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     # The initial data are not passed through mjx.forward here: the scan's first iteration
     # evaluates them with the plant step itself (see ``step``), so that the program holds one
     # copy of MJX's forward pass instead of two (a quarter of a closed loop's compilation).
-    d0 = mjx.make_data(m).replace(qpos=jnp.asarray(qpos0, m.body_mass.dtype))
+    fdt = m.body_mass.dtype  # the data in the model's precision, whatever jax_enable_x64 says
+    d0 = jax.tree_util.tree_map(lambda x: x.astype(fdt) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                plant_data(plant)).replace(qpos=jnp.asarray(qpos0, fdt))
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
     com0 = controller_quantities(robot, state0, ())["com"]
     sole_centres = jnp.asarray(sole_centres if sole_centres is not None else np.zeros((2, 3)), com0.dtype)
@@ -732,7 +840,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         wc = contact_wrenches(plant, d, groups)
         log = dict(qpos=d.qpos, foot_wrench_world=wc[:2], arm_wrench_world=wc[2:], base_height=d.qpos[2],
                    sole_pos=d.site_xpos[plant.sole_sites], sole_rot=d.site_xmat[plant.sole_sites],
-                   tau_applied=jnp.mean(applied, 0))
+                   tau_applied=jnp.mean(applied, 0), plant_overflow=plant_overflow(plant, d))
         return d, pre, log
 
     def controller_period(d, ctl, pre, k):
@@ -740,7 +848,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         ``d`` at its start; the controller's half of the period's log."""
         fsm_state, q_hold, key, act_carry = ctl
         key, sub = jax.random.split(key)
-        t = k * cfg.control_dt
+        t = jnp.asarray(k * cfg.control_dt, com0.dtype)  # the model's precision also under jax_enable_x64
         tau_at_sample = joint_torque(d)
         state, ft, skin = sense(robot, plant, d, sub, params.ft_noise)
         if ft_bias is not None:

@@ -2,7 +2,7 @@
 
     python -m experiments.closed_loop_benchmark [--experiment double_support|four_contacts]
         [--batches 1,4096] [--duration 2.0] [--chunk 0] [--float32] [--controller analytic|qp]
-        [--qp-iters K] [--qr-unroll U] [--out results/closed_loop_benchmark.json]
+        [--qp-iters K] [--qr-unroll U] [--plant-impl jax|warp] [--out results/closed_loop_benchmark.json]
 
 Each robot of a batch runs the whole closed loop (MJX plant at 1 kHz, controller at 100 Hz)
 with its own gains: the CoM stiffness and momentum damping spread linearly between those of
@@ -16,7 +16,9 @@ per batch ``compile_s``, ``run_s``, ``sim_seconds_per_wall_second`` (batch x dur
 control step), ``qp_solved_fraction`` (control steps whose QP reported solved); the JSON is
 rewritten after every batch. ``--qr-unroll U`` sets the controller's
 :data:`wbc_jax.control.tsid.HOUSEHOLDER_UNROLL` (0: fully unrolled; GPU only, the CPU does not
-take the QR path).
+take the QR path). ``--plant-impl warp`` steps the plant with MuJoCo Warp through MJX
+(:data:`experiments.closed_loop.PLANT_IMPLS`; float32 only, needs ``warp-lang``); every row
+then records ``plant_overflow_fraction``, the robots whose contacts ran out of slots (0 expected).
 """
 
 from __future__ import annotations
@@ -32,6 +34,15 @@ from wbc_jax._jsonfile import write_report
 
 
 def _setup(args):
+    from experiments.closed_loop import make_plant
+
+    e, params_for = _experiment(args)
+    if args.plant_impl != "jax":
+        e["plant"] = make_plant(e["plant"].mj_model, args.plant_impl)
+    return e, params_for
+
+
+def _experiment(args):
     from experiments.closed_loop import LoopConfig, default_params, make_plant
     from experiments.double_support import sole_polygons
 
@@ -78,7 +89,7 @@ def run(args):
 def _run(args, qr_unroll):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
-    from experiments.closed_loop import compile_and_run, rollout
+    from experiments.closed_loop import compile_and_run, plant_for_worlds, rollout
     from experiments.double_support import with_qp_iters
     from wbc_jax.control import qp as QP
 
@@ -96,11 +107,14 @@ def _run(args, qr_unroll):
             lambda a, b: a[None] + (b - a)[None] * w.reshape((-1,) + (1,) * jnp.ndim(a)), p0, p1)
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
 
+        plant = plant_for_worlds(e["plant"], min(args.chunk or batch, batch))
+
         def one(p, k):
-            logs = rollout(e["robot"], e["plant"], p, cfg, e["qpos0"], k, sole_centres=e["centres"],
+            logs = rollout(e["robot"], plant, p, cfg, e["qpos0"], k, sole_centres=e["centres"],
                            arm_points=e["arm_points"])
             h = logs["base_height"]
-            out = dict(fell=jnp.min(h) < h[0] - 0.1, tsid_ok=jnp.mean(logs["tsid_ok"]), final_com=logs["com"][-1])
+            out = dict(fell=jnp.min(h) < h[0] - 0.1, tsid_ok=jnp.mean(logs["tsid_ok"]), final_com=logs["com"][-1],
+                       overflow=jnp.any(logs["plant_overflow"]))
             if cfg.controller == "qp":
                 out["qp_solved"] = jnp.mean(logs["qp_status"] == QP.SOLVED)
             return out
@@ -114,7 +128,8 @@ def _run(args, qr_unroll):
                    sim_seconds_per_wall_second=batch * cfg.duration / t_run,
                    robot_steps_per_second=batch * cfg.n_control * cfg.substeps / t_run,
                    fell_fraction=float(np.mean(np.asarray(out["fell"]))),
-                   tsid_ok_fraction=float(np.mean(np.asarray(out["tsid_ok"]))), chunk=args.chunk or None)
+                   tsid_ok_fraction=float(np.mean(np.asarray(out["tsid_ok"]))), chunk=args.chunk or None,
+                   plant_overflow_fraction=float(np.mean(np.asarray(out["overflow"]))))
         if "qp_solved" in out:
             row["qp_solved_fraction"] = float(np.mean(np.asarray(out["qp_solved"])))
         rows.append(row)
@@ -122,7 +137,7 @@ def _run(args, qr_unroll):
               f"{row['sim_seconds_per_wall_second']:9.2f} sim-s/wall-s  fell {row['fell_fraction']:.3f}", flush=True)
         # rewritten after every batch, so a run stopped by a time limit keeps what it measured
         result = dict(experiment=args.experiment, precision="float32" if args.float32 else "float64",
-                      controller=cfg.controller, qp_iters=cfg.qp_iters if cfg.controller == "qp" else None,
+                      controller=cfg.controller, plant_impl=args.plant_impl, qp_iters=cfg.qp_iters if cfg.controller == "qp" else None,
                       qr_unroll=qr_unroll,
                       control_rate_hz=1.0 / cfg.control_dt, sim_rate_hz=1.0 / cfg.sim_dt, rows=rows,
                       device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform,
@@ -145,8 +160,17 @@ def main(argv=None):
                     help="interior-point iterations per control step of the QP controller (default: the loop's)")
     ap.add_argument("--qr-unroll", type=int, default=1,
                     help="unroll of the controller's Householder QR loops (1: loops, 0: fully unrolled)")
+    ap.add_argument("--plant-impl", choices=("jax", "warp"), default="jax",
+                    help="MJX implementation of the plant (warp: MuJoCo Warp, float32, needs warp-lang)")
     ap.add_argument("--out", default="results/closed_loop_benchmark.json")
     args = ap.parse_args(argv)
+    if args.plant_impl == "warp":
+        from experiments.closed_loop import warp_unavailable
+
+        if not args.float32:
+            ap.error("--plant-impl warp runs in float32 (MuJoCo Warp has no float64): add --float32")
+        if warp_unavailable():
+            ap.error(f"--plant-impl warp: {warp_unavailable()}")
     if args.qr_unroll < 0:
         ap.error(f"--qr-unroll takes a count >= 0 (0: fully unrolled), got {args.qr_unroll}")
     if args.qp_iters is not None and (args.controller != "qp" or args.qp_iters < 1):

@@ -8,6 +8,8 @@ Times, each as a ``lax.scan`` compiled apart and run on a fixed standing state o
 at every batch size (``vmap``):
 
 * ``plant_step``: one MJX ``step`` of the flat scene (contacts, constraint solver);
+* ``plant_step_warp``: the same step with MJX's MuJoCo Warp implementation (float32, needs
+  ``warp-lang``; recorded as an error where it is missing);
 * ``control_step``: one controller step of the double-support experiment
   (``experiments.closed_loop.control``: model quantities, force distribution, prioritized
   TSID);
@@ -70,7 +72,7 @@ SVD_SIZES = ((18, 50), (32, 62), (6, 12))
 def case_names():
     """The names of the timed cases, in order."""
     algorithms = [a.name.lower() for a in jax.lax.linalg.SvdAlgorithm if a.name != "DEFAULT"]
-    return (["plant_step", "control_step"] + [f"svd_{r}x{c}_{a}" for r, c in SVD_SIZES
+    return (["plant_step", "plant_step_warp", "control_step"] + [f"svd_{r}x{c}_{a}" for r, c in SVD_SIZES
                                               for a in ["default"] + algorithms]
             + [f"pinv_{r}x{c}" for r, c in SVD_SIZES])
 
@@ -94,7 +96,8 @@ def run(args):
     from mujoco import mjx
 
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, control, default_params, make_plant
+    from experiments.closed_loop import LoopConfig, control, default_params, make_plant, plant_data, plant_for_worlds
+    from experiments.closed_loop import warp_unavailable
     from experiments.double_support import sole_polygons
     from wbc_jax import RobotState
     from wbc_jax.control import tsid as TSID
@@ -124,6 +127,23 @@ def run(args):
     def plant_step(d):
         return mjx.step(m, d.replace(ctrl=tau0.astype(d.qpos.dtype)))
 
+    warp_plant = None
+    if "plant_step_warp" in selected_cases(args.cases) and not warp_unavailable() and args.float32:
+        warp_plant = make_plant(plant.mj_model, "warp")
+
+    def warp_case(batch):
+        """(the warp plant step, the batch's initial data): the data are sized for ``batch``
+        worlds, and the first of the repeated steps evaluates the standing state."""
+        if not args.float32:
+            return "float32 only (MuJoCo Warp has no float64)", None
+        if warp_plant is None:
+            return warp_unavailable(), None
+        wp_plant = plant_for_worlds(warp_plant, batch)
+        mw = wp_plant.mjx_model
+        q = jnp.asarray(qpos0, jnp.float32)
+        dw = jax.jit(jax.vmap(lambda _: plant_data(wp_plant).replace(qpos=q)))(jnp.arange(batch))
+        return (lambda d: mjx.step(mw, d.replace(ctrl=jnp.zeros_like(d.ctrl)))), dw
+
     def control_step(tau):
         # the state depends on the carried torques, so nothing is hoisted out of the scan
         state = state0.replace(joint_positions=state0.joint_positions + 1e-9 * tau)
@@ -143,6 +163,8 @@ def run(args):
         tile = lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x))  # noqa: E731
         cases = {"plant_step": (plant_step, jax.tree_util.tree_map(tile, d0)),
                  "control_step": (control_step, tile(tau0))}
+        if "plant_step_warp" in wanted:
+            cases["plant_step_warp"] = warp_case(batch)
         for name, a in mats.items():
             for alg in [None] + algorithms:
                 def f(x, alg=alg):
@@ -159,13 +181,16 @@ def run(args):
             for unroll in unrolls:
                 TSID.HOUSEHOLDER_UNROLL = unroll  # read when _time traces f
                 try:
-                    try:
-                        t_compile, t = _time(jax.vmap(_repeat(f)), x)
-                        row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile,
-                                   ms_per_call=1e3 * t, us_per_robot=1e6 * t / batch)
-                    except Exception as e:  # an algorithm the backend lacks
-                        row = dict(batch=batch, case=name, qr_unroll=unroll,
-                                   error=f"{type(e).__name__}: {str(e)[:200]}")
+                    if isinstance(f, str):  # a case that cannot run here: the reason
+                        row = dict(batch=batch, case=name, qr_unroll=unroll, error=f)
+                    else:
+                        try:
+                            t_compile, t = _time(jax.vmap(_repeat(f)), x)
+                            row = dict(batch=batch, case=name, qr_unroll=unroll, compile_s=t_compile,
+                                       ms_per_call=1e3 * t, us_per_robot=1e6 * t / batch)
+                        except Exception as e:  # an algorithm the backend lacks
+                            row = dict(batch=batch, case=name, qr_unroll=unroll,
+                                       error=f"{type(e).__name__}: {str(e)[:200]}")
                     if args.cost_analysis and "error" not in row:
                         try:
                             ca = jax.jit(jax.vmap(f)).lower(x).compile().cost_analysis()

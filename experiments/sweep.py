@@ -3,7 +3,7 @@
     python -m experiments.sweep --design default --size N --out DIR
         [--design FILE.json] [--duration S] [--robot NAME_OR_XML] [--chunk C] [--micro-batch B]
         [--memory-limit BYTES] [--devices K] [--baseline-rollouts R] [--cpu-rollouts R]
-        [--fast-compile] [--no-plots]
+        [--fast-compile] [--no-plots] [--plant-impl jax|warp]
 
 **Design** (JSON; ``default`` is :data:`DEFAULT_DESIGN`)::
 
@@ -14,7 +14,8 @@
      "fixed": {NAME: VALUE or {"like": NAME, "scale": s}, ...},
      "solver_iterations": 0, "solver_ls_iterations": 0,   # plant solver limits (0: the model's)
      "plant_contacts": "all" | "feet",   # "feet": the plant collides only the soles (double support)
-     "knee_bend": 0.0}                   # rad: start and hold a crouched posture (double support)
+     "knee_bend": 0.0,                   # rad: start and hold a crouched posture (double support)
+     "plant_impl": "jax" | "warp"}       # MJX implementation of the plant (warp: float32, warp-lang)
 
 ``NAME`` is a parameter of :data:`experiments.sweep_loop.PARAMETERS` (gains, CoM reference,
 controller-model mass and CoM errors, friction, pushes, table height, F/T noise and bias, motor
@@ -123,7 +124,7 @@ DEFAULT_DESIGN = {
 
 DESIGN_KEYS = {"name", "experiment", "actuation", "duration", "settle", "dtype", "seed", "kind", "size", "parameters",
                "fixed", "true_motor_seed", "true_motor_spread", "robot", "plots", "solver_iterations",
-               "solver_ls_iterations", "plant_contacts", "knee_bend"}
+               "solver_ls_iterations", "plant_contacts", "knee_bend", "plant_impl"}
 
 
 def _errors():
@@ -219,6 +220,14 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
         if d["experiment"] != "double_support":
             raise E.DesignError(f"knee_bend is for double_support; {d['experiment']} starts from its own posture")
         d["knee_bend"] = float(bend)
+    impl = design.get("plant_impl", "jax")
+    if impl not in ("jax", "warp"):
+        raise E.DesignError(f"plant_impl {impl!r}: 'jax' (MJX's JAX implementation) or 'warp' (MuJoCo Warp)")
+    if impl != "jax":  # (absent for "jax": the designs written before it keep their hash)
+        if d["dtype"] != "float32":
+            raise E.DesignError(f"plant_impl {impl!r} runs in float32 (MuJoCo Warp has no float64); "
+                                f"the design's dtype is {d['dtype']!r}")
+        d["plant_impl"] = impl
     if duration is not None:
         d["duration"] = float(duration)
     if d["experiment"] not in ("double_support", "four_contacts"):
@@ -548,7 +557,7 @@ def _base(d):
                     dtype=d["dtype"], true_motor_seed=d["true_motor_seed"], true_motor_spread=d["true_motor_spread"],
                     settle=d["settle"], solver_iterations=d["solver_iterations"],
                     solver_ls_iterations=d["solver_ls_iterations"], plant_contacts=d.get("plant_contacts", "all"),
-                    knee_bend=d.get("knee_bend", 0.0))
+                    knee_bend=d.get("knee_bend", 0.0), plant_impl=d.get("plant_impl", "jax"))
     key = ("base", spec)
     if key not in _CACHE:
         _CACHE[key] = make_base(spec)
@@ -593,13 +602,23 @@ class Runner:
         self.compile_s = 0.0
         self.splits = []
         self.memory = {}
+        # MuJoCo Warp on several host CPU devices at once stalls when one call holds more than
+        # one world (its CPU kernels run inside the FFI callback): one rollout per vmap there
+        self.one_world = d.get("plant_impl", "jax") == "warp" and self.platform == "cpu" and self.n_dev > 1
+        if self.one_world and (micro_batch or 1) > 1:
+            raise _errors().DesignError(f"--micro-batch {micro_batch}: the warp plant on {self.n_dev} CPU devices takes one "
+                             "rollout per vmap (--micro-batch 1), or run it on one device (--devices 1)")
 
     def _local_fn(self, micro, local_n):
         import jax
 
         from experiments.sweep_loop import rollout_metrics
 
+        from experiments.closed_loop import plant_for_worlds
+
         base = _base(self.d)
+        # a warp plant's contact pool is shared by the worlds of one vmapped call
+        base = dict(base, plant=plant_for_worlds(base["plant"], min(micro, local_n)))
         seed = self.d["seed"]
 
         def one(a):
@@ -653,7 +672,7 @@ class Runner:
 
     def _plan(self, rows):
         local_n = math.ceil(rows / self.n_dev)
-        micro = self.micro or (8 if self.platform == "cpu" else local_n)
+        micro = self.micro or (1 if self.one_world else 8 if self.platform == "cpu" else local_n)
         micro = max(1, min(micro, local_n))
         local_n = math.ceil(local_n / micro) * micro
         return micro, local_n
@@ -723,6 +742,11 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     raw = dict(raw, size=d["size"], duration=d["duration"], robot=d["robot"])
     if d.get("knee_bend"):
         check_knee_bend(d)
+    if d.get("plant_impl", "jax") == "warp":
+        from experiments.closed_loop import warp_unavailable
+
+        if warp_unavailable():
+            raise _errors().DesignError(f"plant_impl 'warp': {warp_unavailable()}")
     import jax
 
     if d["dtype"] == "float64" and not jax.config.jax_enable_x64:
@@ -834,12 +858,15 @@ def _cpu_subprocess(module, args, log):
 
 def cpu_throughput(raw, n, out, log):
     """The same design's batched sweep on this host's CPU (a separate process with
-    ``JAX_PLATFORMS=cpu``), ``n`` rollouts (the grid re-divided for ``n``), after compilation."""
+    ``JAX_PLATFORMS=cpu``), ``n`` rollouts (the grid re-divided for ``n``), after compilation.
+    Its plant is MJX's JAX implementation whatever the design's ``plant_impl`` (MuJoCo Warp is
+    for NVIDIA GPUs; on a CPU its kernels run one launch at a time)."""
     import shutil
 
     folder = Path(out) / "cpu_sweep"
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
+    raw = {k: v for k, v in raw.items() if k != "plant_impl"}
     (folder / "design.json").write_text(json.dumps(dict(raw, size=int(n))))
     wall = _cpu_subprocess("experiments.sweep", ["--design", folder / "design.json", "--out", folder / "run",
                                                  "--no-plots"], log)
@@ -847,15 +874,17 @@ def cpu_throughput(raw, n, out, log):
     res = {k: s[k] for k in ("n_rollouts", "run_s", "compile_s", "device", "n_devices", "jax", "rollouts_per_second",
                              "robot_seconds_per_wall_second", "chunk_size")}
     res["process_wall_s"] = wall
+    res["plant_impl"] = "jax"
     log(f"CPU sweep: {res['n_rollouts']} rollouts, {res['robot_seconds_per_wall_second']:.3f} robot-s/wall-s")
     return res
 
 
 def cpu_baseline(raw, n, out, log):
-    """:mod:`experiments.sweep_baseline` for the first ``n`` rollouts, CPU only."""
+    """:mod:`experiments.sweep_baseline` for the first ``n`` rollouts, CPU only (its plant is
+    MuJoCo C, so the design's ``plant_impl`` does not reach it)."""
     folder = Path(out) / "cpu_baseline"
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "design.json").write_text(json.dumps(raw))
+    (folder / "design.json").write_text(json.dumps({k: v for k, v in raw.items() if k != "plant_impl"}))
     _cpu_subprocess("experiments.sweep_baseline", ["--design", folder / "design.json", "--rollouts", int(n),
                                                    "--out", folder / "baseline.json"], log)
     res = json.loads((folder / "baseline.json").read_text())
@@ -885,6 +914,8 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
     summary = dict(
         name=d["name"], n_rollouts=int(d["size"]), success_rate=float(np.mean(cols["success"])),
         fell_rate=float(np.mean(cols["fell"])), joint_limit_rate=float(np.mean(cols["joint_limit_s"] > 0)),
+        plant_impl=d.get("plant_impl", "jax"),
+        plant_overflow_rollouts=int(np.sum(cols["plant_overflow"])) if "plant_overflow" in cols else 0,
         rollouts_per_second=d["size"] / run_s,
         robot_seconds_per_wall_second=d["size"] * d["duration"] / run_s, run_s=run_s,
         duration_s=d["duration"], device=recs[-1]["device"], n_devices=recs[-1]["n_devices"],
@@ -1002,11 +1033,21 @@ def main(argv=None):
     ap.add_argument("--baseline-rollouts", type=int, default=0,
                     help="also run the MuJoCo-C Python-loop baseline for this many rollouts (CPU)")
     ap.add_argument("--cpu-rollouts", type=int, default=0, help="also time this many rollouts on the CPU devices")
+    ap.add_argument("--plant-impl", choices=("jax", "warp"), default=None,
+                    help="the design's plant_impl, overridden (warp: MuJoCo Warp, float32 designs, needs warp-lang)")
     ap.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
     ap.add_argument("--fail-after", type=int, default=None, help=argparse.SUPPRESS)  # tests of the resume
     ap.add_argument("--pause-after-chunk", type=float, default=0.0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    d0 = normalize_design(load_design(args.design), size=args.size, duration=args.duration, robot=args.robot)
+    design = load_design(args.design)
+    if args.plant_impl is not None:
+        design = {k: v for k, v in design.items() if k != "plant_impl"}
+        if args.plant_impl != "jax":
+            design["plant_impl"] = args.plant_impl
+    try:
+        d0 = normalize_design(design, size=args.size, duration=args.duration, robot=args.robot)
+    except _errors().WbcError as e:
+        raise SystemExit(f"error: {e}") from e
     import jax
 
     if d0["dtype"] == "float64":
@@ -1015,7 +1056,7 @@ def main(argv=None):
         jax.distributed.initialize()
     devs = jax.local_devices()[: args.devices] if args.devices else None
     try:
-        return run_sweep(args.design, args.size, args.out, duration=args.duration, robot=args.robot, chunk=args.chunk,
+        return run_sweep(design, args.size, args.out, duration=args.duration, robot=args.robot, chunk=args.chunk,
                          micro_batch=args.micro_batch, memory_limit=args.memory_limit, devices=devs,
                          fast_compile=args.fast_compile, plots=not args.no_plots, fail_after=args.fail_after,
                          baseline_rollouts=args.baseline_rollouts, cpu_rollouts=args.cpu_rollouts,

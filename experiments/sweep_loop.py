@@ -25,6 +25,7 @@ Where each parameter acts:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import NamedTuple
 
@@ -110,6 +111,8 @@ METRICS = {
     "max_posture_error_rad": "largest |q - q_des| of any joint over the evaluation window",
     "joint_limit_s": "time with a joint within 1e-3 rad of a limit of its range (the joint limit's contact forces are "
                      "outside the controller's model), whole run",
+    "plant_overflow": "(warp plant) a plant step ran out of contact or constraint slots, so the rollout's physics are "
+                      "not valid (never for the jax plant, whose slots are static); such a rollout is no success",
 }
 
 EVAL_PERIODS = 3  # the double-support experiment's evaluation window: 3 reference periods of 0.15 Hz
@@ -132,6 +135,7 @@ class BaseSpec:
     solver_ls_iterations: int = 0  # its line-search iteration limit (0: the model's own)
     plant_contacts: str = "all"  # "feet": the plant collides only the soles with the ground
     knee_bend: float = 0.0  # rad: start and hold the crouched posture of double_support.bent_knee_posture
+    plant_impl: str = "jax"  # MJX implementation of the plant (closed_loop.PLANT_IMPLS)
 
 
 def _cast_tree(tree, dtype):
@@ -176,8 +180,24 @@ def make_base(spec: BaseSpec) -> dict:
 
         raise DesignError(f"plant_contacts {spec.plant_contacts!r}: 'all' or 'feet'")
     plant = e["plant"]
+    if spec.plant_impl not in ("jax", "warp"):
+        from wbc_jax.errors import DesignError
+
+        raise DesignError(f"plant_impl {spec.plant_impl!r}: 'jax' or 'warp'")
+    if spec.plant_impl == "warp" and dtype != jnp.float32:
+        from wbc_jax.errors import DesignError
+
+        raise DesignError(f"plant_impl 'warp' runs in float32 (MuJoCo Warp has no float64), not {dtype}")
+    if spec.plant_impl != "jax":
+        from experiments.closed_loop import make_plant
+
+        # MuJoCo Warp takes its solver limits from the MuJoCo model it is built from
+        m = copy.deepcopy(plant.mj_model)
+        m.opt.iterations = int(spec.solver_iterations or m.opt.iterations)
+        m.opt.ls_iterations = int(spec.solver_ls_iterations or m.opt.ls_iterations)
+        plant = make_plant(m, spec.plant_impl)
     pm = _cast_tree(plant.mjx_model, dtype)
-    if spec.solver_iterations or spec.solver_ls_iterations:
+    if spec.plant_impl == "jax" and (spec.solver_iterations or spec.solver_ls_iterations):
         pm = pm.replace(opt=pm.opt.replace(iterations=int(spec.solver_iterations or pm.opt.iterations),
                                            ls_iterations=int(spec.solver_ls_iterations or pm.opt.ls_iterations)))
     plant = dataclasses.replace(plant, mjx_model=pm)
@@ -325,7 +345,7 @@ class MetricsReducer:
         return dict(k=jnp.zeros((), jnp.int32), h0=z, fall_time=jnp.asarray(jnp.nan, self.dtype),
                     com_sq=jnp.zeros(3, self.dtype), n_win=z, margin=jnp.full(2, inf), cone=-inf, fn_min=inf,
                     sat=z, trk_sq=z, est_sq=z, tsid=z, arm_first=jnp.full(2, inf), arm_err=-inf, post_sq=z,
-                    post_max=z, at_limit=z)
+                    post_max=z, at_limit=z, overflow=jnp.zeros((), bool))
 
     def update(self, a, log):
         cfg = self.cfg
@@ -358,7 +378,8 @@ class MetricsReducer:
                    est_sq=a["est_sq"] + wf * est, tsid=a["tsid"] + log["tsid_ok"].astype(self.dtype),
                    post_sq=a["post_sq"] + wf * jnp.mean(dq ** 2),
                    post_max=jnp.maximum(a["post_max"], jnp.where(win, jnp.max(jnp.abs(dq)), 0.0)),
-                   at_limit=a["at_limit"] + at_limit.astype(self.dtype) * cfg.control_dt)
+                   at_limit=a["at_limit"] + at_limit.astype(self.dtype) * cfg.control_dt,
+                   overflow=a["overflow"] | jnp.asarray(log.get("plant_overflow", False)))
         if cfg.arms:
             skin = log["skin"]
             first = jnp.where(skin & jnp.isinf(a["arm_first"]), t, a["arm_first"])
@@ -379,7 +400,7 @@ class MetricsReducer:
         k = jnp.maximum(a["k"], 1).astype(self.dtype)
         tsid_all = a["tsid"] >= k
         tsid_frac = jnp.where(tsid_all, jnp.asarray(1.0, self.dtype), a["tsid"] / k)
-        return dict(success=(~fell) & (margin > 0) & tsid_all & (a["at_limit"] == 0), fell=fell,
+        return dict(success=(~fell) & (margin > 0) & tsid_all & (a["at_limit"] == 0) & ~a["overflow"], fell=fell,
                     fall_time_s=a["fall_time"],
                     com_rms_error_m=jnp.linalg.norm(com), com_rms_error_x_m=com[0], com_rms_error_y_m=com[1],
                     com_rms_error_z_m=com[2], min_cop_margin_l_m=a["margin"][0], min_cop_margin_r_m=a["margin"][1],
@@ -389,7 +410,7 @@ class MetricsReducer:
                     torque_saturation_s=a["sat"], torque_tracking_rms_Nm=jnp.sqrt(a["trk_sq"] / n_win),
                     estimator_error_rms_Nm=(jnp.sqrt(a["est_sq"] / n_win) if self.v_max is not None else nan),
                     tsid_ok_fraction=tsid_frac, posture_rms_error_rad=jnp.sqrt(a["post_sq"] / n_win),
-                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"])
+                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"], plant_overflow=a["overflow"])
 
 
 def rollout_inputs(base: dict, p: dict, key):

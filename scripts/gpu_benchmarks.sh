@@ -5,10 +5,12 @@
 # limit, writing logs and JSON into OUT (default results/gpu) after each step.
 #   STEPS="dyn qp acc ident loopc closed probe study tune" BUDGET=560 OUT=results/gpu bash scripts/gpu_benchmarks.sh
 # Per-step knobs: QP_S (default 240) QP_ARGS (batches, ablations and warm starts), DYN_S DYN_BATCHES DYN_ARGS (default "--profile 8192 --ablations 8192"; empty skips both),
-# CLOSED_S CLOSED_BATCHES CLOSED_DUR (simulated s, default 2.0) CLOSED_ARGS (e.g. --float32),
+# CLOSED_S CLOSED_BATCHES CLOSED_DUR (simulated s, default 2.0) CLOSED_ARGS (e.g. --float32) CLOSED_IMPLS (plant implementations, one run
+# each, default "jax"; e.g. "jax warp", which needs warp-lang in /tmp/site and --float32),
 # LOOPC_S LOOPC_BATCHES LOOPC_UNROLL (default 1,0: QR loops rolled and unrolled) LOOPC_ARGS (e.g. --cost-analysis) LOOPC_CASES (default plant_step,control_step,pinv: the svd_* cases of the
 # sizes above 32 take about 50 s each at batch 4096), STUDY_S SIZE DUR CHUNK, TUNE_S, DESIGN (probe and study;
-# default "default", e.g. experiments/designs/default_fast_plant.json), PROBE_DESIGNS (several designs probed
+# default "default", e.g. experiments/designs/default_fast_plant.json), STUDY_ARGS (more sweep options of probe and study, e.g.
+# "--plant-impl warp"), BASELINE_N CPU_N (the study's MuJoCo C loop and CPU sweep rollouts, default 2 and 8), PROBE_DESIGNS (several designs probed
 # one after the other, default DESIGN) PROBE_S (limit of each).
 set -u
 OUT=${OUT:-results/gpu}; mkdir -p "$OUT"
@@ -35,10 +37,11 @@ ident) step ident 150 python3 -m identification.benchmark --robot $R --out $OUT/
 loopc) step loopc ${LOOPC_S:-120} python3 -m experiments.loop_components_benchmark --robot $R --batches ${LOOPC_BATCHES:-1,512,4096} --float32 --cases ${LOOPC_CASES:-plant_step,control_step,pinv} --qr-unroll ${LOOPC_UNROLL:-1,0} ${LOOPC_ARGS:-} --out $OUT/loop_components_h100.json ;;
 qp) step qp ${QP_S:-240} python3 -m experiments.qp_benchmark --robot $R --float32 ${QP_ARGS:---batch 1 16 256 1024 4096 --ablate-iters 1 10 --ablate-bounds --warm-iters 4 5 6 8 12} --out $OUT/qp_benchmark_h100.json ;;
 acc) step acc 120 python3 -m experiments.qp_float32_accuracy --robot $R --batch 4096 --chunk 4096 --out $OUT/qp_float32_accuracy_h100.json ;;
-closed) step closed ${CLOSED_S:-150} python3 -m experiments.closed_loop_benchmark --robot $R --batches ${CLOSED_BATCHES:-1,4096} --duration ${CLOSED_DUR:-2.0} ${CLOSED_ARGS:-} --out $OUT/closed_loop_h100.json ;;
+closed) for impl in ${CLOSED_IMPLS:-jax}; do sfx=$([ $impl = jax ] && echo "" || echo "_$impl")
+  step closed$sfx ${CLOSED_S:-150} python3 -m experiments.closed_loop_benchmark --robot $R --batches ${CLOSED_BATCHES:-1,4096} --duration ${CLOSED_DUR:-2.0} --plant-impl $impl ${CLOSED_ARGS:-} --out $OUT/closed_loop_h100$sfx.json; done ;;
 probe) for d in ${PROBE_DESIGNS:-${DESIGN:-default}}; do tag=$(basename $d .json)
-  step probe_$tag ${PROBE_S:-300} python3 -m experiments.sweep --design $d --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R --out $OUT/sweep_probe_$tag; done ;;
-study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --chunk ${CHUNK:-2048} --baseline-rollouts 2 --cpu-rollouts 8 --robot $R --out $OUT/sweep_study ;;
+  step probe_$tag ${PROBE_S:-300} python3 -m experiments.sweep --design $d --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R ${STUDY_ARGS:-} --out $OUT/sweep_probe_$tag; done ;;
+study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --chunk ${CHUNK:-2048} --baseline-rollouts ${BASELINE_N:-2} --cpu-rollouts ${CPU_N:-8} --robot $R ${STUDY_ARGS:-} --out $OUT/sweep_study ;;
 tune) step tune ${TUNE_S:-300} python3 -m experiments.tune --robot $R --duration 1.5 --batch 8 --heldout 16 --steps 30 --out $OUT/tune ;;
 esac
 done

@@ -256,9 +256,60 @@ def _check_metrics_against_full_logs(ref, logs_fn, r):
     assert got["joint_limit_s"] == pytest.approx(at.sum() * cfg.control_dt, abs=1e-12)
     assert (got["joint_limit_s"] > 0) == bool(post["joints_at_limit"])
     assert got["success"] == (not got["fell"] and got["min_cop_margin_m"] > 0 and got["tsid_ok_fraction"] == 1.0
-                              and got["joint_limit_s"] == 0)
+                              and got["joint_limit_s"] == 0 and not got["plant_overflow"])
+    assert not got["plant_overflow"]  # the jax plant's slots are static
     assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error")]))
     assert np.isnan(got["fall_time_s"]) == (not got["fell"]) and np.isnan(got["arm_force_rel_error"])
+
+
+def _warp_or_skip():
+    from experiments.closed_loop import warp_unavailable
+
+    if warp_unavailable():
+        pytest.skip(warp_unavailable())
+
+
+def test_warp_plant_sweep_runs_the_reference_design(ref, tmp_path):
+    """The reference design on the MuJoCo Warp plant (float32), one chunk over the 4 devices
+    (one rollout per vmap there): no rollout falls, as in the reference, none ran out of contact
+    slots, and every metric is finite where the reference's is. (After the push the float32
+    trajectories part from the float64 reference by up to millimetres: the next test compares
+    the logs before it.)"""
+    _warp_or_skip()
+    d = dict(_design(), dtype="float32", plant_impl="warp")
+    s = S.run_sweep(d, SIZE, tmp_path / "warp", chunk=SIZE, fast_compile=True, quiet=True, plots=False)
+    assert s["plant_impl"] == "warp" and s["plant_overflow_rollouts"] == 0
+    w, j = _results(tmp_path / "warp"), ref[2]
+    assert set(w) == set(j) and not w["plant_overflow"].any()
+    np.testing.assert_array_equal(w["fell"], j["fell"])
+    for k in METRICS:
+        np.testing.assert_array_equal(np.isfinite(w[k].astype(float)), np.isfinite(j[k].astype(float)), err_msg=k)
+    np.testing.assert_allclose(w["com_rms_error_m"], j["com_rms_error_m"], atol=2e-3)  # millimetres apart
+
+
+def test_warp_plant_logs_match_the_reference_before_the_push(logs_fn):
+    """Rollout 0 of the reference design on the Warp plant (float32) against the JAX plant
+    (float64) until the push starts: base and joints, the feet's contact wrenches (from their
+    bodies' cfrc_ext against the contact sums), the commanded torques."""
+    _warp_or_skip()
+    from experiments.sweep_loop import rollout_logs
+
+    d, base, run = logs_fn
+    table = S.expand_design(d)
+    p = {k: jnp.asarray(table[k][0]) for k in PARAMETERS}
+    ref_logs = run(p, 0)
+    dw = S.normalize_design(dict(_design(), dtype="float32", plant_impl="warp"), size=SIZE)
+    bw = S._base(dw)
+    key = jax.random.fold_in(jax.random.PRNGKey(d["seed"]), 0)
+    logs = jax.tree_util.tree_map(np.asarray, jax.jit(lambda p, k: rollout_logs(bw, p, k))(
+        {k: v.astype(jnp.float32) for k, v in p.items()}, key))
+    before = ref_logs["t"] < float(table["push_time"][0])
+    assert before.sum() >= 5
+    assert not logs["plant_overflow"].any()
+    # float32 against float64 over 5 control periods: 1e-6 m on the CoM, half a newton on the
+    # feet's 160 N, 0.02 N m on the torques (observed); a sign or frame error would be tens of N
+    for k, atol in (("qpos", 3e-5), ("com", 2e-5), ("foot_wrench_world", 1.5), ("tau", 0.07)):
+        np.testing.assert_allclose(logs[k][before], ref_logs[k][before], atol=atol, rtol=0, err_msg=k)
 
 
 def test_push_moves_the_base(ref, logs_fn):

@@ -1,0 +1,155 @@
+"""The MuJoCo Warp plant (``make_plant(..., "warp")``) on the CPU, through Warp's own compiler:
+its steps against MuJoCo C, its contact wrenches against the JAX plant's contact sums, its
+overflow flag, and a short closed loop against the same loop on the JAX plant."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from experiments.closed_loop import (contact_wrenches, make_plant, plant_data, plant_for_worlds, plant_overflow,
+                                     warp_unavailable)
+
+pytestmark = pytest.mark.skipif(warp_unavailable() is not None, reason=str(warp_unavailable()))
+
+N_STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def scene():
+    import wbc_jax
+
+    robot = wbc_jax.load_robot("iCubGazeboV2_5", scene="flat")
+    return robot, robot.mj_model
+
+
+def _groups(plant):
+    return [(g,) for g in plant.foot_geoms] + list(plant.arm_geoms)
+
+
+def _warp_run(plant, q0, ctrls):
+    """``N_STEPS`` warp steps of ``len(ctrls)`` worlds in one vmap, each world with its torques."""
+    m = plant.mjx_model
+    q = jnp.asarray(q0, jnp.float32)
+    d = jax.vmap(lambda _: plant_data(plant).replace(qpos=q))(jnp.arange(len(ctrls)))
+
+    groups = _groups(plant)
+
+    def one(dd, c):  # the step, its overflow flag and the wrenches on the feet and the arms
+        dd = mjx.step(m, dd.replace(ctrl=c))
+        return dd, (plant_overflow(plant, dd), contact_wrenches(plant, dd, groups))
+
+    def body(d, _):
+        return jax.vmap(one)(d, ctrls)
+
+    d, (overflow, wrenches) = jax.jit(lambda d: jax.lax.scan(body, d, None, length=N_STEPS))(d)
+    return d, overflow, wrenches[-1]
+
+
+def _c_wrenches(m, md, groups):
+    """MuJoCo C's contact wrenches on the geom groups, [force; torque about the origin] in world
+    axes, from ``mj_contactForce`` (the force on geom2; negated for geom1)."""
+    out = np.zeros((len(groups), 6))
+    f6 = np.zeros(6)
+    for i in range(md.ncon):
+        c = md.contact[i]
+        mujoco.mj_contactForce(m, md, i, f6)
+        fw = c.frame.reshape(3, 3).T @ f6[:3]
+        w = np.concatenate([fw, np.cross(c.pos, fw)])
+        for k, grp in enumerate(groups):
+            out[k] += w if c.geom2 in grp else (-w if c.geom1 in grp else 0.0)
+    return out
+
+
+def test_warp_steps_and_wrenches_match_mujoco_c(scene):
+    robot, m = scene
+    q0 = m.key_qpos[0].copy()
+    rng = np.random.default_rng(3)
+    ctrls = jnp.asarray(rng.normal(scale=2.0, size=(2, m.nu)), jnp.float32)  # one torque vector per world
+    plant = make_plant(m, "warp", worlds=2)
+    assert plant.impl == "warp" and plant.contacts == 32 and plant.worlds == 2
+    d, overflow, wrenches = _warp_run(plant, q0, ctrls)
+    assert not np.any(np.asarray(overflow))
+    groups = _groups(plant)
+    for w in range(2):
+        md = mujoco.MjData(m)
+        md.qpos[:] = q0
+        md.ctrl[:] = np.asarray(ctrls[w], np.float64)
+        for _ in range(N_STEPS):
+            mujoco.mj_step(m, md)
+        # float32 against MuJoCo C's float64, 40 steps of a robot standing on 8 contacts
+        np.testing.assert_allclose(np.asarray(d.qpos[w]), md.qpos, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(d.qvel[w]), md.qvel, atol=2e-3)
+        # both hold the contact forces of the last step's start state (mj_step's forward pass)
+        wc = _c_wrenches(m, md, groups)
+        ww = np.asarray(wrenches[w])
+        assert wc[0, 2] > 50 and wc[1, 2] > 50 and np.all(wc[2:] == 0)  # both feet carry the robot
+        # the warp wrenches come from the feet's cfrc_ext, MuJoCo C's from its contact list
+        np.testing.assert_allclose(ww, wc, atol=1e-3 * np.abs(wc).max())
+
+
+def test_overflow_is_flagged(scene):
+    """Data sized for one world (32 contact slots), stepped as five standing robots (8 sole
+    contacts each): the shared contact pool runs out, the flag says so (the sweep's
+    ``plant_overflow`` metric), and a starved world sinks into the floor."""
+    robot, m = scene
+    plant = make_plant(m, "warp", worlds=1)
+    ctrls = jnp.zeros((5, m.nu), jnp.float32)
+    d, overflow, _ = _warp_run(plant, m.key_qpos[0], ctrls)
+    assert np.asarray(overflow).any()
+    d3, ov3, _ = _warp_run(plant_for_worlds(plant, 5), m.key_qpos[0], ctrls)
+    assert not np.asarray(ov3).any()
+    z, z3 = np.asarray(d.qpos[:, 2]), np.asarray(d3.qpos[:, 2])
+    np.testing.assert_allclose(z3, z3[0], atol=1e-6)  # the same robot five times
+    assert z.min() < z3[0] - 1e-3
+
+
+def test_bad_impl_and_worlds(scene):
+    _, m = scene
+    with pytest.raises(ValueError, match="plant impl 'mjwarp'"):
+        make_plant(m, "mjwarp")
+    with pytest.raises(ValueError, match="worlds must be at least 1"):
+        make_plant(m, "warp", worlds=0)
+    assert plant_for_worlds(make_plant(m), 8).worlds == 1  # the JAX plant needs no sizing
+
+
+def test_warp_design_errors():
+    from experiments.sweep import normalize_design
+    from wbc_jax.errors import DesignError
+
+    with pytest.raises(DesignError, match="plant_impl 'mujoco'"):
+        normalize_design({"plant_impl": "mujoco", "parameters": {"mass_error": [0.0]}}, size=1)
+    with pytest.raises(DesignError, match="float32"):
+        normalize_design({"plant_impl": "warp", "dtype": "float64", "parameters": {"mass_error": [0.0]}}, size=1)
+    d = normalize_design({"parameters": {"mass_error": [0.0]}}, size=1)
+    assert "plant_impl" not in d  # the jax plant leaves the design (and its hash) as before
+
+
+def test_solver_iteration_limit_is_not_an_overflow(scene):
+    """MuJoCo Warp flags a solver stopped at its iteration limit in the same bitmask as lost
+    contacts; ``plant_overflow`` counts only the lost slots."""
+    import copy
+
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+    _, m = scene
+    m1 = copy.deepcopy(m)
+    m1.opt.iterations = 1
+    m1.opt.ls_iterations = 1
+    plant = make_plant(m1, "warp", worlds=2)
+    ctrls = jnp.asarray(np.random.default_rng(0).normal(scale=20.0, size=(2, m.nu)), jnp.float32)
+    q = jnp.asarray(m.key_qpos[0], jnp.float32)
+    d = jax.vmap(lambda _: plant_data(plant).replace(qpos=q))(jnp.arange(2))
+
+    def body(d, _):
+        d = jax.vmap(lambda dd, c: mjx.step(plant.mjx_model, dd.replace(ctrl=c)))(d, ctrls)
+        return d, (d._impl.overflow, jax.vmap(lambda dd: plant_overflow(plant, dd))(d))
+
+    _, (raw, flags) = jax.jit(lambda d: jax.lax.scan(body, d, None, length=20))(d)
+    limits = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    assert np.any(np.asarray(raw) & limits)
+    assert not np.asarray(flags).any()
