@@ -446,6 +446,10 @@ def _static_sizes(mj_model):
 
 
 def make_plant(mj_model, impl: str = "jax", worlds: int = 1) -> Plant:
+    """The plant of a generated scene's ``mujoco.MjModel``, stepped by MJX's ``impl``
+    (:data:`PLANT_IMPLS`; ``"warp"`` sized for ``worlds`` rollouts per vmapped call).
+    ``ValueError`` for another ``impl``; ``RuntimeError`` saying what to install when
+    ``"warp"`` is asked for without ``warp-lang``."""
     if impl not in PLANT_IMPLS:
         raise ValueError(f"plant impl {impl!r}: one of {', '.join(PLANT_IMPLS)}")
     gid = lambda n: mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731

@@ -153,3 +153,43 @@ def test_solver_iteration_limit_is_not_an_overflow(scene):
     limits = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
     assert np.any(np.asarray(raw) & limits)
     assert not np.asarray(flags).any()
+
+
+def test_per_world_friction_and_push_match_mujoco_c(scene):
+    """What a sweep varies per rollout reaches each warp world: the geoms' friction (a batched
+    model field, as ``apply_parameters`` sets it) and a push on the base (``xfrc_applied``).
+    Two worlds, friction 1.0 and 0.05, the same 150 N sideways push for 120 steps: each follows
+    MuJoCo C run with its friction, and the low-friction robot's feet slide."""
+    import copy
+
+    robot, m = scene
+    plant = make_plant(m, "warp", worlds=2)
+    base = int(m.jnt_bodyid[0])
+    mus = jnp.asarray([1.0, 0.05], jnp.float32)
+    q = jnp.asarray(m.key_qpos[0], jnp.float32)
+    d = jax.vmap(lambda _: plant_data(plant).replace(qpos=q))(jnp.arange(2))
+
+    def one(dd, mu):
+        mm = plant.mjx_model
+        mm = mm.replace(geom_friction=mm.geom_friction.at[:, 0].set(mu))
+        xf = jnp.zeros_like(dd.xfrc_applied).at[base, 1].set(150.0)
+        return mjx.step(mm, dd.replace(xfrc_applied=xf))
+
+    n = 3 * N_STEPS
+    d = jax.jit(lambda d: jax.lax.scan(lambda dd, _: (jax.vmap(one)(dd, mus), None), d, None, length=n)[0])(d)
+    sole = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "l_sole_contact")
+    md0 = mujoco.MjData(m)
+    md0.qpos[:] = m.key_qpos[0]
+    mujoco.mj_kinematics(m, md0)
+    slide = np.abs(np.asarray(d.site_xpos[:, sole, 1]) - md0.site_xpos[sole, 1])
+    for w, mu in enumerate([1.0, 0.05]):
+        mc = copy.deepcopy(m)
+        mc.geom_friction[:, 0] = mu
+        md = mujoco.MjData(mc)
+        md.qpos[:] = m.key_qpos[0]
+        md.xfrc_applied[base, 1] = 150.0
+        for _ in range(n):
+            mujoco.mj_step(mc, md)
+        # float32 against float64 over 0.12 s (observed 5e-7 sticking, 1e-5 sliding)
+        np.testing.assert_allclose(np.asarray(d.qpos[w]), md.qpos, atol=1e-4, err_msg=f"friction {mu}")
+    assert slide[0] < 2e-4 < 1e-3 < slide[1]  # the sticking sole stays, the slippery one slides
