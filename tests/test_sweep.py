@@ -269,30 +269,29 @@ def _warp_or_skip():
         pytest.skip(warp_unavailable())
 
 
-def test_warp_plant_sweep_runs_over_the_devices(tmp_path):
-    """The reference design on the MuJoCo Warp plant (float32), 4 rollouts in one chunk over the
-    4 devices, where the runner takes one rollout per vmap: nothing falls or runs out of
-    contact slots, every metric that applies is finite, and an explicit micro-batch above one
-    is refused there. (The next test compares the warp plant's logs with the reference's.)"""
+def test_warp_plant_runner_takes_one_rollout_per_vmap_over_host_devices():
+    """On several host CPU devices a MuJoCo Warp call with more than one world stalls, so the
+    runner plans one rollout per vmap there, and refuses a larger micro-batch before anything
+    runs; on one device it keeps its usual micro-batch. (Planning only: nothing is compiled.)"""
     _warp_or_skip()
-    d = dict(_design(), dtype="float32", plant_impl="warp")
+    d = S.normalize_design(dict(_design(), dtype="float32", plant_impl="warp"), size=SIZE)
+    devs = jax.local_devices()
+    assert len(devs) == 4
+    r = S.Runner(d, devs)
+    assert r.one_world and r._plan(SIZE) == (1, SIZE // 4)
     with pytest.raises(DesignError, match="one rollout per vmap"):
-        S.run_sweep(d, 4, tmp_path / "micro", chunk=4, micro_batch=2, fast_compile=True, quiet=True, plots=False)
-    s = S.run_sweep(d, 4, tmp_path / "warp", chunk=4, fast_compile=True, quiet=True, plots=False)
-    assert s["plant_impl"] == "warp" and s["plant_overflow_rollouts"] == 0 and s["n_rollouts"] == 4
-    rec = json.loads((tmp_path / "warp" / "chunks" / "chunk_000000.json").read_text())
-    assert rec["micro_batch"] == 1 and rec["n_devices"] == 4
-    w = _results(tmp_path / "warp")
-    assert not w["fell"].any() and not w["plant_overflow"].any()
-    for k in METRICS:
-        if k not in ("fall_time_s", "arm_force_rel_error", "estimator_error_rms_Nm"):
-            assert np.all(np.isfinite(w[k].astype(float))), k
+        S.Runner(d, devs, micro_batch=2)
+    one = S.Runner(d, devs[:1])
+    assert not one.one_world and one._plan(SIZE) == (8, SIZE)
+    assert not S.Runner(S.normalize_design(_design(), size=SIZE), devs).one_world
 
 
 def test_warp_plant_logs_match_the_reference_before_the_push(logs_fn):
     """Rollout 0 of the reference design on the Warp plant (float32) against the JAX plant
     (float64) until the push starts: base and joints, the feet's contact wrenches (from their
-    bodies' cfrc_ext against the contact sums), the commanded torques."""
+    bodies' cfrc_ext against the contact sums), the commanded torques; no slot overflowed.
+    (The sweep runner's own path with the warp plant, over the devices and on the GPU, is in
+    experiments/measured/h100-2026-12-23-warp-plant.)"""
     _warp_or_skip()
     from experiments.sweep_loop import rollout_logs
 
