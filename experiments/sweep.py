@@ -220,8 +220,10 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
         if d["experiment"] != "double_support":
             raise E.DesignError(f"knee_bend is for double_support; {d['experiment']} starts from its own posture")
         d["knee_bend"] = float(bend)
+    from experiments.closed_loop import PLANT_IMPLS
+
     impl = design.get("plant_impl", "jax")
-    if impl not in ("jax", "warp"):
+    if impl not in PLANT_IMPLS:
         raise E.DesignError(f"plant_impl {impl!r}: 'jax' (MJX's JAX implementation) or 'warp' (MuJoCo Warp)")
     if impl != "jax":  # (absent for "jax": the designs written before it keep their hash)
         if d["dtype"] != "float32":

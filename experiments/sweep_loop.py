@@ -180,7 +180,9 @@ def make_base(spec: BaseSpec) -> dict:
 
         raise DesignError(f"plant_contacts {spec.plant_contacts!r}: 'all' or 'feet'")
     plant = e["plant"]
-    if spec.plant_impl not in ("jax", "warp"):
+    from experiments.closed_loop import PLANT_IMPLS
+
+    if spec.plant_impl not in PLANT_IMPLS:
         from wbc_jax.errors import DesignError
 
         raise DesignError(f"plant_impl {spec.plant_impl!r}: 'jax' or 'warp'")
