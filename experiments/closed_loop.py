@@ -757,6 +757,9 @@ def initial_hold(robot, cfg: LoopConfig, q0):
     return q0, QP.cold_start(sz["n"], sz["m"], dtype)
 
 
+PARK_HEIGHT = 10.0  # m: a stopped rollout's plant is parked this far above its initial posture
+
+
 @full_float32_matmuls
 def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos0, key,
             actuation=ideal_actuation, sole_centres=None, arm_points=None, *, reducer=None, disturbance=None,
@@ -786,7 +789,14 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
       pytree (called once per control step with that step's log dict, the same keys as
       above) and ``finalize(acc)`` -> the result; the rollout then returns ``finalize`` of the
       running reduction instead of the stacked logs, so nothing per step is kept in memory
-      (the reduction lives in the scan carry);
+      (the reduction lives in the scan carry). A reducer whose ``stops`` attribute is true
+      also has ``halted(acc)`` -> a boolean: from the control period after the one that made it
+      true, the rollout stops simulating: its plant steps start from a parked state
+      (:data:`PARK_HEIGHT` above the initial posture, at rest, zero control, no disturbance;
+      no contact and no active constraint, so a batched constraint solver, which iterates
+      until its slowest problem has converged, is not held up by it) and ``update`` is no
+      longer applied (e.g. :class:`experiments.sweep_loop.MetricsReducer` with
+      ``stop_at_fall``: a fallen robot stops at its fall);
     * ``disturbance``: ``fn(plant_m, d) -> xfrc_applied`` (nbody, 6), the external wrenches
       (MuJoCo ``xfrc_applied``: world force and torque at each body's CoM) during the plant step
       that starts from ``d`` (``d.time`` is the simulated time), e.g. a push on the base;
@@ -813,13 +823,22 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     def joint_torque(d):
         return (d.qfrc_actuator + d.qfrc_passive)[m.nv - nj:]
 
-    def plant_step(d, command, first):
+    stops = reducer is not None and bool(getattr(reducer, "stops", False))
+    park_qpos = d0.qpos.at[2].add(PARK_HEIGHT)
+
+    def plant_step(d, command, first, halted):
         """One MJX step; with ``first`` (the scan's first iteration) the integration is undone
-        and the inputs are zero, so the step is ``mjx.forward`` of the initial state."""
+        and the inputs are zero, so the step is ``mjx.forward`` of the initial state; with
+        ``halted`` (a stopped rollout) it starts from the parked state with zero inputs."""
+        off = first
+        if stops:
+            d = d.replace(qpos=jnp.where(halted, park_qpos, d.qpos), qvel=jnp.where(halted, 0.0, d.qvel),
+                          qacc_warmstart=jnp.where(halted, 0.0, d.qacc_warmstart))
+            off = first | halted
         pre = (d.qpos, d.qvel)
-        d_in = d.replace(ctrl=jnp.where(first, 0.0, actuation.plant(m, command, d.qvel)))
+        d_in = d.replace(ctrl=jnp.where(off, 0.0, actuation.plant(m, command, d.qvel)))
         if disturbance is not None:
-            d_in = d_in.replace(xfrc_applied=jnp.where(first, 0.0, disturbance(m, d_in)))
+            d_in = d_in.replace(xfrc_applied=jnp.where(off, 0.0, disturbance(m, d_in)))
         d = mjx.step(m, d_in)
         d = d.replace(**{f: jnp.where(first, getattr(d_in, f), getattr(d, f)) for f in frozen})
         return d, ((joint_torque(d), pre) if sampled else joint_torque(d))
@@ -833,9 +852,9 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         nudot = jnp.concatenate([d.qacc[:3], R @ d.qacc[3:6], d.qacc[6:]])
         return dict(obs, sample_state=st, sample_nudot=nudot)
 
-    def plant_period(d, command, pre, first):
+    def plant_period(d, command, pre, first, halted):
         """The plant steps of one control period and the plant's half of the period's log."""
-        d, out = jax.lax.scan(lambda dd, _: plant_step(dd, command, first), d, None, length=cfg.substeps)
+        d, out = jax.lax.scan(lambda dd, _: plant_step(dd, command, first, halted), d, None, length=cfg.substeps)
         if sampled:
             applied, pres = out
             pre = jax.tree_util.tree_map(lambda x: x[-1], pres)
@@ -875,12 +894,14 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     def step(carry, i):
         d, command, ctl, pre, acc, pending = carry
         first = i == 0
-        d, pre, plant_log = plant_period(d, command, pre, first)
+        halted = reducer.halted(acc) if stops else False
+        d, pre, plant_log = plant_period(d, command, pre, first, halted)
         log = dict(pending, **plant_log)  # period i - 1
         scan_tick(i - 1)  # progress bars (a no-op unless one is active when the loop is traced)
         ctl, command, pending = controller_period(d, ctl, pre, i)
         if reducer is not None:
-            acc = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), acc, reducer.update(acc, log))
+            keep = (first | halted) if stops else first
+            acc = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), acc, reducer.update(acc, log))
             return (d, command, ctl, pre, acc, pending), None
         return (d, command, ctl, pre, acc, pending), log
 

@@ -3,7 +3,7 @@
     python -m experiments.sweep --design default --size N --out DIR
         [--design FILE.json] [--duration S] [--robot NAME_OR_XML] [--chunk C] [--micro-batch B]
         [--memory-limit BYTES] [--devices K] [--baseline-rollouts R] [--cpu-rollouts R]
-        [--fast-compile] [--no-plots] [--plant-impl jax|warp]
+        [--fast-compile] [--no-plots] [--plant-impl jax|warp] [--stop-at-fall]
 
 **Design** (JSON; ``default`` is :data:`DEFAULT_DESIGN`)::
 
@@ -15,7 +15,8 @@
      "solver_iterations": 0, "solver_ls_iterations": 0,   # plant solver limits (0: the model's)
      "plant_contacts": "all" | "feet",   # "feet": the plant collides only the soles (double support)
      "knee_bend": 0.0,                   # rad: start and hold a crouched posture (double support)
-     "plant_impl": "jax" | "warp"}       # MJX implementation of the plant (warp: float32, warp-lang)
+     "plant_impl": "jax" | "warp",       # MJX implementation of the plant (warp: float32, warp-lang)
+     "stop_at_fall": false}              # true: a rollout stops simulating once it has fallen
 
 ``NAME`` is a parameter of :data:`experiments.sweep_loop.PARAMETERS` (gains, CoM reference,
 controller-model mass and CoM errors, friction, pushes, table height, F/T noise and bias, motor
@@ -60,11 +61,24 @@ each chunk with a JSON record beside it (``chunk_NNNNNN.json``: rows, timing, sh
 point resumes with the chunks it had finished and recomputes only the others. Once all are
 there: ``results.npz`` (all rows, consolidated), ``summary.json`` (``n_rollouts``,
 ``success_rate``, ``fell_rate``, ``joint_limit_rate`` (rollouts with ``joint_limit_s > 0``),
-``rollouts_per_second``, ``robot_seconds_per_wall_second``, ``device``, the table of the most
-fragile settings), ``fragile.md`` and the maps ``success_map.png`` and
+``rollouts_per_second``, ``robot_seconds_per_wall_second`` (simulated robot-seconds, see
+``stop_at_fall``, over the chunks' run time), ``device``, the table of the most fragile settings), ``fragile.md`` and the maps ``success_map.png`` and
 ``com_error_map.png``. Per-chunk ``.npz`` columns (NumPy only) rather than Arrow/Parquet: the
 results are a few dozen numeric columns of at most some 10^5 rows, the atomic-rename protocol
 needs whole files per chunk anyway, and NumPy is already a dependency.
+
+**Stopping at the fall** (``"stop_at_fall": true``; ``--stop-at-fall``). A rollout that has
+fallen (metric ``fell``) stops simulating: from the next control period on, its plant steps
+start from a parked state (the initial posture 10 m above the ground, at rest, no torque, no
+push), which has no contact and no active constraint, so the constraint solver of a batched
+step, which iterates until the slowest rollout of the batch has converged, is no longer held
+up by fallen robots (they converge slowly). The metrics of such a rollout stop at the fall
+(its minima, maxima, sums and RMS values are those of the control periods up to and
+including the fall; ``fell`` and ``fall_time_s`` as without it), and it counts
+``fall_time_s`` robot-seconds, not ``duration``, in ``robot_seconds_per_wall_second``
+(``summary.json`` also gives ``simulated_robot_seconds``). The MuJoCo C baseline
+(:mod:`experiments.sweep_baseline`) stops its rollouts at the fall and counts the same way.
+Rollouts that do not fall are unchanged, bit for bit.
 
 **Bad input** raises before anything is written: an unknown parameter
 (:class:`wbc_jax.errors.UnknownNameError`), an empty or inconsistent design
@@ -124,7 +138,7 @@ DEFAULT_DESIGN = {
 
 DESIGN_KEYS = {"name", "experiment", "actuation", "duration", "settle", "dtype", "seed", "kind", "size", "parameters",
                "fixed", "true_motor_seed", "true_motor_spread", "robot", "plots", "solver_iterations",
-               "solver_ls_iterations", "plant_contacts", "knee_bend", "plant_impl"}
+               "solver_ls_iterations", "plant_contacts", "knee_bend", "plant_impl", "stop_at_fall"}
 
 
 def _errors():
@@ -230,6 +244,11 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
             raise E.DesignError(f"plant_impl {impl!r} runs in float32 (MuJoCo Warp has no float64); "
                                 f"the design's dtype is {d['dtype']!r}")
         d["plant_impl"] = impl
+    stop = design.get("stop_at_fall", False)
+    if not isinstance(stop, bool):
+        raise E.DesignError(f"stop_at_fall {stop!r}: true or false")
+    if stop:  # (absent when false: the designs written before it keep their hash)
+        d["stop_at_fall"] = True
     if duration is not None:
         d["duration"] = float(duration)
     if d["experiment"] not in ("double_support", "four_contacts"):
@@ -559,7 +578,8 @@ def _base(d):
                     dtype=d["dtype"], true_motor_seed=d["true_motor_seed"], true_motor_spread=d["true_motor_spread"],
                     settle=d["settle"], solver_iterations=d["solver_iterations"],
                     solver_ls_iterations=d["solver_ls_iterations"], plant_contacts=d.get("plant_contacts", "all"),
-                    knee_bend=d.get("knee_bend", 0.0), plant_impl=d.get("plant_impl", "jax"))
+                    knee_bend=d.get("knee_bend", 0.0), plant_impl=d.get("plant_impl", "jax"),
+                    stop_at_fall=d.get("stop_at_fall", False))
     key = ("base", spec)
     if key not in _CACHE:
         _CACHE[key] = make_base(spec)
@@ -840,8 +860,8 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     return summary
 
 
-SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "rollouts_per_second",
-         "robot_seconds_per_wall_second", "run_s", "compile_s", "wall_s_last_run", "device", "n_devices", "jax",
+SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "rollouts_per_second", "stop_at_fall",
+         "simulated_robot_seconds", "robot_seconds_per_wall_second", "run_s", "compile_s", "wall_s_last_run", "device", "n_devices", "jax",
          "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
 
 
@@ -912,14 +932,15 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
     run_s = float(sum(r["run_s"] for r in recs))
     last = man["runs"][-1] if man["runs"] else {}
     varied = list(d["parameters"])
+    simulated = float(np.sum(simulated_seconds(d, cols)))
     fragile = fragile_settings(cols, varied)
     summary = dict(
         name=d["name"], n_rollouts=int(d["size"]), success_rate=float(np.mean(cols["success"])),
         fell_rate=float(np.mean(cols["fell"])), joint_limit_rate=float(np.mean(cols["joint_limit_s"] > 0)),
         plant_impl=d.get("plant_impl", "jax"),
         plant_overflow_rollouts=int(np.sum(cols["plant_overflow"])) if "plant_overflow" in cols else 0,
-        rollouts_per_second=d["size"] / run_s,
-        robot_seconds_per_wall_second=d["size"] * d["duration"] / run_s, run_s=run_s,
+        rollouts_per_second=d["size"] / run_s, stop_at_fall=bool(d.get("stop_at_fall", False)),
+        simulated_robot_seconds=simulated, robot_seconds_per_wall_second=simulated / run_s, run_s=run_s,
         duration_s=d["duration"], device=recs[-1]["device"], n_devices=recs[-1]["n_devices"],
         jax=last.get("jax"), platform=last.get("platform"), dtype=d["dtype"], chunk_size=store.chunk_size,
         n_chunks=store.n_chunks, compile_s=last.get("compile_s"), wall_s_last_run=last.get("wall_s"),
@@ -933,6 +954,15 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
         summary["plots"] = plot_maps(store.out, cols, varied)
     _atomic_json(store.out / "summary.json", summary)
     return summary
+
+
+def simulated_seconds(d, cols):
+    """Simulated time of each rollout (s): the design's duration, or with ``stop_at_fall`` the
+    time of the fall for a rollout that fell (its simulation stopped there)."""
+    dur = np.full(len(cols["fell"]), float(d["duration"]))
+    if not d.get("stop_at_fall"):
+        return dur
+    return np.where(np.asarray(cols["fell"], bool), np.nan_to_num(cols["fall_time_s"].astype(float), nan=0.0), dur)
 
 
 def _groups(cols, varied):
@@ -1037,6 +1067,8 @@ def main(argv=None):
     ap.add_argument("--cpu-rollouts", type=int, default=0, help="also time this many rollouts on the CPU devices")
     ap.add_argument("--plant-impl", choices=("jax", "warp"), default=None,
                     help="the design's plant_impl, overridden (warp: MuJoCo Warp, float32 designs, needs warp-lang)")
+    ap.add_argument("--stop-at-fall", action="store_true",
+                    help="set the design's stop_at_fall: a rollout stops simulating once it has fallen")
     ap.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
     ap.add_argument("--fail-after", type=int, default=None, help=argparse.SUPPRESS)  # tests of the resume
     ap.add_argument("--pause-after-chunk", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -1046,6 +1078,8 @@ def main(argv=None):
         design = {k: v for k, v in design.items() if k != "plant_impl"}
         if args.plant_impl != "jax":
             design["plant_impl"] = args.plant_impl
+    if args.stop_at_fall:
+        design = dict(design, stop_at_fall=True)
     try:
         d0 = normalize_design(design, size=args.size, duration=args.duration, robot=args.robot)
     except _errors().WbcError as e:

@@ -14,7 +14,8 @@ gains and F/T noise and bias) is called from Python with the NumPy state: one fu
 the motor model (eq. 3 with the true coefficients) is a second jitted function called before
 every ``mj_step``. Compilation is timed apart (a warm-up call).
 
-Reports robot-seconds per wall-second (``R x duration / wall time``), prints a line and writes
+Reports robot-seconds per wall-second (simulated time over wall time: ``R x duration``, or with
+the design's ``stop_at_fall`` each fallen rollout's time up to its fall), prints a line and writes
 JSON (with the device and the jax and mujoco versions). Each rollout also reports the
 constraint-solver iterations MuJoCo needed per plant step (mean, median, 99th percentile,
 max, and the model's limit): a batched MJX step iterates until its slowest rollout has
@@ -44,7 +45,8 @@ def run_baseline(d, table, n_rollouts, log=print):
 
     cpu = jax.devices("cpu")[0]
     n_rollouts = int(min(n_rollouts, d["size"]))
-    results, wall, compile_s = [], 0.0, 0.0
+    results, wall, compile_s, simulated_total = [], 0.0, 0.0, 0.0
+    stop_at_fall = bool(d.get("stop_at_fall", False))
     with jax.default_device(cpu):
         base = _base(d)
         cfg = base["cfg"]
@@ -168,18 +170,24 @@ def run_baseline(d, table, n_rollouts, log=print):
                 h = float(data.qpos[2])
                 h0 = h if h0 is None else h0
                 fell = fell or h < h0 - 0.1
+                simulated = (k + 1) * cfg.control_dt
+                if fell and stop_at_fall:
+                    break
             wall += time.perf_counter() - t0
+            simulated_total += simulated
             ni = np.asarray(niter)
-            results.append(dict(fell=bool(fell), final_base_height=float(data.qpos[2]),
+            results.append(dict(fell=bool(fell), simulated_s=simulated, final_base_height=float(data.qpos[2]),
                                 solver_iterations=dict(mean=float(ni.mean()), p50=float(np.median(ni)),
                                                        p99=float(np.percentile(ni, 99)), max=int(ni.max()),
                                                        limit=int(m.opt.iterations))))
+    periods = round(simulated_total / cfg.control_dt)
     out = dict(n_rollouts=n_rollouts, duration_s=d["duration"], wall_s=wall, compile_s=compile_s,
-               robot_seconds_per_wall_second=n_rollouts * d["duration"] / wall,
-               control_period_wall_ms=1e3 * wall / (n_rollouts * cfg.n_control), device=cpu.device_kind,
+               stop_at_fall=stop_at_fall, simulated_robot_seconds=simulated_total,
+               robot_seconds_per_wall_second=simulated_total / wall,
+               control_period_wall_ms=1e3 * wall / max(periods, 1), device=cpu.device_kind,
                platform="cpu", jax=jax.__version__, mujoco=mujoco.__version__, actuation=d["actuation"],
                rollouts=results)
-    log(f"MuJoCo C Python loop: {n_rollouts} rollouts x {d['duration']} s in {wall:.1f} s -> "
+    log(f"MuJoCo C Python loop: {n_rollouts} rollouts, {simulated_total:.2f} simulated s in {wall:.1f} s -> "
         f"{out['robot_seconds_per_wall_second']:.3f} robot-s/wall-s ({out['control_period_wall_ms']:.2f} ms per "
         f"control period of {1e3 * cfg.control_dt:.0f} ms)")
     its = [r["solver_iterations"] for r in results]

@@ -136,6 +136,7 @@ class BaseSpec:
     plant_contacts: str = "all"  # "feet": the plant collides only the soles with the ground
     knee_bend: float = 0.0  # rad: start and hold the crouched posture of double_support.bent_knee_posture
     plant_impl: str = "jax"  # MJX implementation of the plant (closed_loop.PLANT_IMPLS)
+    stop_at_fall: bool = False  # a rollout stops simulating (plant parked, metrics frozen) once it has fallen
 
 
 def _cast_tree(tree, dtype):
@@ -340,6 +341,15 @@ class MetricsReducer:
     arm_force: jax.Array
     dtype: object
     joint_range: jax.Array = None  # (n, 2) of :func:`experiments.double_support.joint_ranges`; None: no joint-limit metric (0)
+    stop_at_fall: bool = False  # ``halted`` once the rollout has fallen (see ``rollout``'s ``reducer``)
+
+    @property
+    def stops(self):
+        return self.stop_at_fall
+
+    def halted(self, a):
+        """Traced: whether the rollout has fallen by the last reduced control period."""
+        return ~jnp.isnan(a["fall_time"])
 
     def init(self):
         z = jnp.zeros((), self.dtype)
@@ -421,7 +431,7 @@ def rollout_inputs(base: dict, p: dict, key):
     act = x["actuation"]
     reducer = MetricsReducer(tuple(base["polygons_j"]), base["cfg"], x["mu"], base["torque_limit"],
                              None if act is None else act.v_max, x["params"].arm_force, base["dtype"],
-                             base.get("joint_range"))
+                             base.get("joint_range"), stop_at_fall=bool(getattr(base.get("spec"), "stop_at_fall", False)))
     from experiments.closed_loop import ideal_actuation
 
     kwargs = dict(actuation=act if act is not None else ideal_actuation, sole_centres=base["centres"],

@@ -18,6 +18,17 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # inherit it). Set it to 0 to test the optimized programs.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
+import importlib.util  # noqa: E402
+
+if importlib.util.find_spec("warp") is not None:
+    # MuJoCo Warp's kernels, compiled for the CPU by the tests (once per machine, cached by
+    # Warp): without backward kernels (the tests differentiate no Warp step) and at LLVM -O0,
+    # half the compilation (about 30 s instead of 58 s on a 2-core machine)
+    import warp  # noqa: E402
+
+    warp.config.enable_backward = False
+    warp.config.optimization_level = 0
+
 import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402

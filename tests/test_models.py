@@ -3,6 +3,7 @@
 import importlib.util
 from pathlib import Path
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -113,8 +114,9 @@ def test_locked_joints_equal_the_full_model_with_those_joints_still(icub):
     q[keep], qd[keep] = s.joint_positions, s.joint_velocities
     full = s.replace(joint_positions=q, joint_velocities=qd)
     idx = list(range(6)) + [6 + k for k in keep]
-    assert_rel(D.mass_matrix(locked, s), np.asarray(D.mass_matrix(icub, full))[np.ix_(idx, idx)], 1e-9)
-    assert_rel(D.bias_forces(locked, s), np.asarray(D.bias_forces(icub, full))[idx], 1e-9)
+    M, h = jax.jit(D.mass_matrix), jax.jit(D.bias_forces)  # (compiled: faster than op by op)
+    assert_rel(M(locked, s), np.asarray(M(icub, full))[np.ix_(idx, idx)], 1e-9)
+    assert_rel(h(locked, s), np.asarray(h(icub, full))[idx], 1e-9)
 
 
 def test_sole_boxes_lie_on_the_contact_frames_and_robot_stands_on_the_floor(icub):

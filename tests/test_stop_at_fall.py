@@ -1,0 +1,149 @@
+"""``stop_at_fall``: a fallen rollout stops simulating (parked plant, frozen metrics).
+
+Two rollouts of the double-support experiment (float64, ideal actuation, 0.6 s): one pushed
+sideways by 16 N s at 0.02 s (it tips over), one not pushed (it stands). The in-loop metrics with ``stop_at_fall`` are checked against the
+reducer folded over the full logs of the same rollouts without it: the standing rollout's over
+every control period, the fallen one's up to and including the period of its fall. The MuJoCo C
+baseline stops at the fall too and counts the same simulated time.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from wbc_jax.errors import DesignError
+
+from experiments import sweep as S
+from experiments.sweep_loop import METRICS, PARAMETERS, rollout_inputs, rollout_logs, rollout_metrics
+
+PUSHES = (16.0, 0.0)  # N s sideways on the base at 0.02 s: the first rollout falls (near 0.45 s), the second stands
+DURATION = 0.6
+
+
+def _design(stop):
+    d = dict(S.DEFAULT_DESIGN, dtype="float64", duration=DURATION, settle=0.05, actuation="ideal", size=2,
+             parameters={"push_impulse": list(PUSHES)}, fixed={"push_time": 0.02, "push_direction": 90.0})
+    if stop:
+        d["stop_at_fall"] = True
+    return S.normalize_design(d)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    from experiments.closed_loop import FAST_COMPILE_OPTIONS
+
+    d_stop, d_full = _design(True), _design(False)
+    table = S.expand_design(d_stop)
+    P = {k: jnp.asarray(table[k]) for k in PARAMETERS}
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(d_stop["seed"]), i))(jnp.arange(2))
+    b_stop, b_full = S._base(d_stop), S._base(d_full)
+
+    def compiled(fn, base):
+        f = jax.jit(jax.vmap(lambda p, k: fn(base, p, k)))
+        return f.lower(P, keys).compile(compiler_options=FAST_COMPILE_OPTIONS)
+
+    metrics = jax.tree_util.tree_map(np.asarray, compiled(rollout_metrics, b_stop)(P, keys))
+    logs = jax.tree_util.tree_map(np.asarray, compiled(rollout_logs, b_full)(P, keys))
+    return dict(d=d_stop, table=table, P=P, keys=keys, base=b_stop, metrics=metrics, logs=logs)
+
+
+def _fold(base, p, key, logs, n):
+    """The reducer of the rollout folded over its first ``n`` logged control periods."""
+    _, _, reducer = rollout_inputs(base, p, key)
+    upd = jax.jit(reducer.update)
+    acc = reducer.init()
+    for k in range(n):
+        acc = upd(acc, jax.tree_util.tree_map(lambda x: jnp.asarray(x[k]), logs))
+    return jax.tree_util.tree_map(np.asarray, reducer.finalize(acc))
+
+
+def _row(tree, r):
+    return jax.tree_util.tree_map(lambda x: x[r], tree)
+
+
+def test_design_key_is_checked_and_absent_when_false():
+    assert "stop_at_fall" not in S.normalize_design(S.DEFAULT_DESIGN)  # older designs keep their hash
+    assert S.design_hash(S.normalize_design(dict(S.DEFAULT_DESIGN, stop_at_fall=False))) == \
+        S.design_hash(S.normalize_design(S.DEFAULT_DESIGN))
+    assert S.design_hash(_design(True)) != S.design_hash(_design(False))
+    with pytest.raises(DesignError, match="stop_at_fall"):
+        S.normalize_design(dict(S.DEFAULT_DESIGN, stop_at_fall="yes"))
+
+
+def test_parked_state_has_no_contact_and_no_constraint(runs):
+    """What a stopped rollout's plant steps start from: MuJoCo C finds no contact and no
+    constraint row there (so the batched solver has nothing to iterate on for it)."""
+    from experiments.closed_loop import PARK_HEIGHT
+
+    m = runs["base"]["plant"].mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = runs["base"]["qpos0"]
+    for _ in range(50):  # (the initial posture is a hair above the ground: let it touch down)
+        mujoco.mj_step(m, d)
+    assert d.ncon > 0 and d.nefc > 0  # the soles on the ground
+    d.qpos[:] = runs["base"]["qpos0"]
+    d.qpos[2] += PARK_HEIGHT
+    d.qvel[:] = 0
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 0 and d.nefc == 0
+
+
+def test_standing_rollout_is_unchanged_and_fallen_one_stops_at_its_fall(runs):
+    met, logs, base = runs["metrics"], runs["logs"], runs["base"]
+    n = logs["t"].shape[1]
+    assert n == round(DURATION / base["cfg"].control_dt)
+    stand, fall = PUSHES.index(0.0), PUSHES.index(16.0)
+    # the standing rollout: the metrics of the whole run
+    assert not met["fell"][stand]
+    full = _fold(base, _row(runs["P"], stand), runs["keys"][stand], _row(logs, stand), n)
+    for k in METRICS:
+        np.testing.assert_allclose(met[k][stand], full[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    # the fallen rollout: the metrics up to its fall
+    assert met["fell"][fall]
+    t_fall = float(met["fall_time_s"][fall])
+    k_fall = round(t_fall / base["cfg"].control_dt)  # periods 0 .. k_fall - 1 were simulated
+    assert 0 < k_fall < n - 5
+    lf = _row(logs, fall)
+    h = lf["base_height"]
+    assert h[k_fall - 1] < h[0] - 0.1 <= h[k_fall - 2]  # the full run falls at the same period
+    upto = _fold(base, _row(runs["P"], fall), runs["keys"][fall], lf, k_fall)
+    after = _fold(base, _row(runs["P"], fall), runs["keys"][fall], lf, n)
+    for k in METRICS:
+        np.testing.assert_allclose(met[k][fall], upto[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    assert after["fall_time_s"] == pytest.approx(t_fall)
+    # the run without the stop goes on falling: its metrics are not those at the fall
+    changed = [k for k in METRICS if not np.allclose(after[k], upto[k], rtol=1e-6, equal_nan=True)]
+    assert changed
+
+
+def test_summary_counts_the_simulated_seconds(runs):
+    cols = dict(runs["metrics"], index=np.arange(2))
+    sim = S.simulated_seconds(runs["d"], cols)
+    fall = PUSHES.index(16.0)
+    np.testing.assert_allclose(sim, [runs["metrics"]["fall_time_s"][fall], DURATION] if fall == 0 else
+                               [DURATION, runs["metrics"]["fall_time_s"][fall]])
+    np.testing.assert_allclose(S.simulated_seconds(_design(False), cols), [DURATION, DURATION])
+
+
+def test_mujoco_c_baseline_stops_at_the_fall(runs):
+    from experiments.sweep_baseline import run_baseline
+
+    d = runs["d"]
+    out = run_baseline(d, runs["table"], 2, log=lambda *a: None)
+    sims = [r["simulated_s"] for r in out["rollouts"]]
+    fell = [r["fell"] for r in out["rollouts"]]
+    stand, fall = PUSHES.index(0.0), PUSHES.index(16.0)
+    assert fell[fall] and not fell[stand]
+    assert sims[stand] == pytest.approx(DURATION)
+    # MuJoCo C's plant tips over as MJX's does (the time of a tipping fall is sensitive to the
+    # plant's numerics: within a few control periods), and the loop stopped at the period of
+    # its fall: the base just below the criterion (0.1 m under its first-period height), far
+    # above where a fallen iCub lies
+    dt = runs["base"]["cfg"].control_dt
+    assert abs(sims[fall] - runs["metrics"]["fall_time_s"][fall]) <= 5 * dt + 1e-9
+    h0 = float(runs["logs"]["base_height"][fall, 0])
+    assert h0 - 0.15 < out["rollouts"][fall]["final_base_height"] < h0 - 0.1
+    assert out["simulated_robot_seconds"] == pytest.approx(sum(sims))
+    assert out["robot_seconds_per_wall_second"] == pytest.approx(sum(sims) / out["wall_s"])
