@@ -860,7 +860,7 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     return summary
 
 
-SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "rollouts_per_second", "stop_at_fall",
+SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "plant_diverged_rollouts", "rollouts_per_second", "stop_at_fall",
          "simulated_robot_seconds", "robot_seconds_per_wall_second", "run_s", "compile_s", "wall_s_last_run", "device", "n_devices", "jax",
          "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
 
@@ -939,6 +939,7 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
         fell_rate=float(np.mean(cols["fell"])), joint_limit_rate=float(np.mean(cols["joint_limit_s"] > 0)),
         plant_impl=d.get("plant_impl", "jax"),
         plant_overflow_rollouts=int(np.sum(cols["plant_overflow"])) if "plant_overflow" in cols else 0,
+        plant_diverged_rollouts=int(np.sum(cols["plant_diverged"])) if "plant_diverged" in cols else 0,
         rollouts_per_second=d["size"] / run_s, stop_at_fall=bool(d.get("stop_at_fall", False)),
         simulated_robot_seconds=simulated, robot_seconds_per_wall_second=simulated / run_s, run_s=run_s,
         duration_s=d["duration"], device=recs[-1]["device"], n_devices=recs[-1]["n_devices"],

@@ -113,6 +113,8 @@ METRICS = {
                      "outside the controller's model), whole run",
     "plant_overflow": "(warp plant) a plant step ran out of contact or constraint slots, so the rollout's physics are "
                       "not valid (never for the jax plant, whose slots are static); such a rollout is no success",
+    "plant_diverged": "the plant's state (qpos) became non-finite: the simulation diverged, the metrics after it are "
+                      "NaN or meaningless and fell may be missed; such a rollout is no success",
 }
 
 EVAL_PERIODS = 3  # the double-support experiment's evaluation window: 3 reference periods of 0.15 Hz
@@ -357,7 +359,7 @@ class MetricsReducer:
         return dict(k=jnp.zeros((), jnp.int32), h0=z, fall_time=jnp.asarray(jnp.nan, self.dtype),
                     com_sq=jnp.zeros(3, self.dtype), n_win=z, margin=jnp.full(2, inf), cone=-inf, fn_min=inf,
                     sat=z, trk_sq=z, est_sq=z, tsid=z, arm_first=jnp.full(2, inf), arm_err=-inf, post_sq=z,
-                    post_max=z, at_limit=z, overflow=jnp.zeros((), bool))
+                    post_max=z, at_limit=z, overflow=jnp.zeros((), bool), diverged=jnp.zeros((), bool))
 
     def update(self, a, log):
         cfg = self.cfg
@@ -391,7 +393,8 @@ class MetricsReducer:
                    post_sq=a["post_sq"] + wf * jnp.mean(dq ** 2),
                    post_max=jnp.maximum(a["post_max"], jnp.where(win, jnp.max(jnp.abs(dq)), 0.0)),
                    at_limit=a["at_limit"] + at_limit.astype(self.dtype) * cfg.control_dt,
-                   overflow=a["overflow"] | jnp.asarray(log.get("plant_overflow", False)))
+                   overflow=a["overflow"] | jnp.asarray(log.get("plant_overflow", False)),
+                   diverged=a["diverged"] | ~jnp.all(jnp.isfinite(log["qpos"] if "qpos" in log else h)))
         if cfg.arms:
             skin = log["skin"]
             first = jnp.where(skin & jnp.isinf(a["arm_first"]), t, a["arm_first"])
@@ -412,7 +415,8 @@ class MetricsReducer:
         k = jnp.maximum(a["k"], 1).astype(self.dtype)
         tsid_all = a["tsid"] >= k
         tsid_frac = jnp.where(tsid_all, jnp.asarray(1.0, self.dtype), a["tsid"] / k)
-        return dict(success=(~fell) & (margin > 0) & tsid_all & (a["at_limit"] == 0) & ~a["overflow"], fell=fell,
+        return dict(success=(~fell) & (margin > 0) & tsid_all & (a["at_limit"] == 0) & ~a["overflow"] & ~a["diverged"],
+                    fell=fell,
                     fall_time_s=a["fall_time"],
                     com_rms_error_m=jnp.linalg.norm(com), com_rms_error_x_m=com[0], com_rms_error_y_m=com[1],
                     com_rms_error_z_m=com[2], min_cop_margin_l_m=a["margin"][0], min_cop_margin_r_m=a["margin"][1],
@@ -422,7 +426,8 @@ class MetricsReducer:
                     torque_saturation_s=a["sat"], torque_tracking_rms_Nm=jnp.sqrt(a["trk_sq"] / n_win),
                     estimator_error_rms_Nm=(jnp.sqrt(a["est_sq"] / n_win) if self.v_max is not None else nan),
                     tsid_ok_fraction=tsid_frac, posture_rms_error_rad=jnp.sqrt(a["post_sq"] / n_win),
-                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"], plant_overflow=a["overflow"])
+                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"], plant_overflow=a["overflow"],
+                    plant_diverged=a["diverged"])
 
 
 def rollout_inputs(base: dict, p: dict, key):

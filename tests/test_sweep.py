@@ -256,7 +256,7 @@ def _check_metrics_against_full_logs(ref, logs_fn, r):
     assert got["joint_limit_s"] == pytest.approx(at.sum() * cfg.control_dt, abs=1e-12)
     assert (got["joint_limit_s"] > 0) == bool(post["joints_at_limit"])
     assert got["success"] == (not got["fell"] and got["min_cop_margin_m"] > 0 and got["tsid_ok_fraction"] == 1.0
-                              and got["joint_limit_s"] == 0 and not got["plant_overflow"])
+                              and got["joint_limit_s"] == 0 and not got["plant_overflow"] and not got["plant_diverged"])
     assert not got["plant_overflow"]  # the jax plant's slots are static
     assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error")]))
     assert np.isnan(got["fall_time_s"]) == (not got["fell"]) and np.isnan(got["arm_force_rel_error"])
@@ -482,7 +482,8 @@ def test_sweep_notebook_reads_the_shipped_h100_study(tmp_path, monkeypatch):
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_success_counts_tsid_steps_without_a_quotient(dtype):
     """A rollout succeeds only if every TSID step passed, and the fraction is then exactly 1.0;
-    one failed step makes the rollout fail, with the fraction (T - 1) / T. (The reducer compares
+    one failed step makes the rollout fail, with the fraction (T - 1) / T; so does one step with a
+    non-finite plant state (``plant_diverged``). (The reducer compares
     counts because the quotient compared with 1.0 failed on the GPU, where 150 / 150 came out as
     0.99999994; the CPU divides exactly, so this test checks the rule, not that rounding.)"""
     from experiments.closed_loop import LoopConfig
@@ -495,10 +496,11 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
     T = 150
     update = jax.jit(red.update)
 
-    def run(bad_step):
+    def run(bad_step, nan_step=-1):
         acc = red.init()
         for k in range(T):
             log = dict(t=jnp.asarray(k * cfg.control_dt, dtype), base_height=jnp.asarray(0.6, dtype),
+                       qpos=jnp.full(3, jnp.nan if k == nan_step else 0.6, dtype),
                        com=jnp.zeros(3, dtype), com_des=jnp.zeros(3, dtype),
                        foot_wrench_world=jnp.asarray([[0.0, 0.0, 160.0, 0.0, 0.0, 0.0]] * 2, dtype),
                        sole_pos=jnp.zeros((2, 3), dtype),
@@ -509,8 +511,11 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
             acc = update(acc, log)
         return red.finalize(acc)
 
-    good, bad = run(-1), run(70)
+    good, bad, diverged = run(-1), run(70), run(-1, nan_step=90)
     assert bool(good["success"]) and float(good["tsid_ok_fraction"]) == 1.0
+    assert not bool(good["plant_diverged"]) and not bool(bad["plant_diverged"])
+    # one non-finite plant state: flagged, no success, although nothing else failed
+    assert bool(diverged["plant_diverged"]) and not bool(diverged["success"]) and not bool(diverged["fell"])
     assert not bool(bad["success"])
     assert float(bad["tsid_ok_fraction"]) == pytest.approx((T - 1) / T, rel=1e-6)
 
