@@ -823,7 +823,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     def joint_torque(d):
         return (d.qfrc_actuator + d.qfrc_passive)[m.nv - nj:]
 
-    stops = reducer is not None and bool(getattr(reducer, "stops", False))
+    stops = bool(getattr(reducer, "stops", False))
     park_qpos = d0.qpos.at[2].add(PARK_HEIGHT)
 
     def plant_step(d, command, first, halted):

@@ -62,8 +62,8 @@ point resumes with the chunks it had finished and recomputes only the others. On
 there: ``results.npz`` (all rows, consolidated), ``summary.json`` (``n_rollouts``,
 ``success_rate``, ``fell_rate``, ``joint_limit_rate`` (rollouts with ``joint_limit_s > 0``),
 ``rollouts_per_second``, ``robot_seconds_per_wall_second`` (simulated robot-seconds, see
-``stop_at_fall``, over the chunks' run time), ``device``, the table of the most fragile settings), ``fragile.md`` and the maps ``success_map.png`` and
-``com_error_map.png``. Per-chunk ``.npz`` columns (NumPy only) rather than Arrow/Parquet: the
+``stop_at_fall``, over the chunks' run time), ``device``, the table of the most fragile
+settings), ``fragile.md`` and the maps ``success_map.png`` and ``com_error_map.png``. Per-chunk ``.npz`` columns (NumPy only) rather than Arrow/Parquet: the
 results are a few dozen numeric columns of at most some 10^5 rows, the atomic-rename protocol
 needs whole files per chunk anyway, and NumPy is already a dependency.
 
@@ -78,7 +78,8 @@ including the fall; ``fell`` and ``fall_time_s`` as without it), and it counts
 ``fall_time_s`` robot-seconds, not ``duration``, in ``robot_seconds_per_wall_second``
 (``summary.json`` also gives ``simulated_robot_seconds``). The MuJoCo C baseline
 (:mod:`experiments.sweep_baseline`) stops its rollouts at the fall and counts the same way.
-Rollouts that do not fall are unchanged, bit for bit.
+Rollouts that do not fall take the same steps and get the same metrics (checked to 1e-9 in
+``tests/test_stop_at_fall.py``).
 
 **Bad input** raises before anything is written: an unknown parameter
 (:class:`wbc_jax.errors.UnknownNameError`), an empty or inconsistent design
@@ -860,9 +861,9 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     return summary
 
 
-SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "plant_diverged_rollouts", "rollouts_per_second", "stop_at_fall",
-         "simulated_robot_seconds", "robot_seconds_per_wall_second", "run_s", "compile_s", "wall_s_last_run", "device", "n_devices", "jax",
-         "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
+SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "plant_diverged_rollouts",
+         "rollouts_per_second", "stop_at_fall", "simulated_robot_seconds", "robot_seconds_per_wall_second", "run_s",
+         "compile_s", "wall_s_last_run", "device", "n_devices", "jax", "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
 
 
 def _cpu_subprocess(module, args, log):

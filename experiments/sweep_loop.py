@@ -343,11 +343,7 @@ class MetricsReducer:
     arm_force: jax.Array
     dtype: object
     joint_range: jax.Array = None  # (n, 2) of :func:`experiments.double_support.joint_ranges`; None: no joint-limit metric (0)
-    stop_at_fall: bool = False  # ``halted`` once the rollout has fallen (see ``rollout``'s ``reducer``)
-
-    @property
-    def stops(self):
-        return self.stop_at_fall
+    stops: bool = False  # the design's stop_at_fall: ``halted`` once fallen (see ``rollout``'s ``reducer``)
 
     def halted(self, a):
         """Traced: whether the rollout has fallen by the last reduced control period."""
@@ -436,7 +432,7 @@ def rollout_inputs(base: dict, p: dict, key):
     act = x["actuation"]
     reducer = MetricsReducer(tuple(base["polygons_j"]), base["cfg"], x["mu"], base["torque_limit"],
                              None if act is None else act.v_max, x["params"].arm_force, base["dtype"],
-                             base.get("joint_range"), stop_at_fall=bool(getattr(base.get("spec"), "stop_at_fall", False)))
+                             base.get("joint_range"), stops=base["spec"].stop_at_fall)
     from experiments.closed_loop import ideal_actuation
 
     kwargs = dict(actuation=act if act is not None else ideal_actuation, sole_centres=base["centres"],

@@ -1,10 +1,11 @@
 """``stop_at_fall``: a fallen rollout stops simulating (parked plant, frozen metrics).
 
 Two rollouts of the double-support experiment (float64, ideal actuation, 0.6 s): one pushed
-sideways by 16 N s at 0.02 s (it tips over), one not pushed (it stands). The in-loop metrics with ``stop_at_fall`` are checked against the
-reducer folded over the full logs of the same rollouts without it: the standing rollout's over
-every control period, the fallen one's up to and including the period of its fall. The MuJoCo C
-baseline stops at the fall too and counts the same simulated time.
+sideways by 16 N s at 0.02 s (it tips over), one not pushed (it stands). The in-loop metrics
+with ``stop_at_fall`` are checked against the reducer folded over the full logs of the same
+rollouts without it: the standing rollout's over every control period, the fallen one's up to
+and including the period of its fall. The MuJoCo C baseline stops at the fall too and counts
+the same simulated time.
 """
 
 import jax
