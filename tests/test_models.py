@@ -114,9 +114,10 @@ def test_locked_joints_equal_the_full_model_with_those_joints_still(icub):
     q[keep], qd[keep] = s.joint_positions, s.joint_velocities
     full = s.replace(joint_positions=q, joint_velocities=qd)
     idx = list(range(6)) + [6 + k for k in keep]
-    M, h = jax.jit(D.mass_matrix), jax.jit(D.bias_forces)  # (compiled: faster than op by op)
-    assert_rel(M(locked, s), np.asarray(M(icub, full))[np.ix_(idx, idx)], 1e-9)
-    assert_rel(h(locked, s), np.asarray(h(icub, full))[idx], 1e-9)
+    Mh = jax.jit(lambda r, x: (D.mass_matrix(r, x), D.bias_forces(r, x)))  # (one compilation per model)
+    (M_l, h_l), (M_f, h_f) = Mh(locked, s), Mh(icub, full)
+    assert_rel(M_l, np.asarray(M_f)[np.ix_(idx, idx)], 1e-9)
+    assert_rel(h_l, np.asarray(h_f)[idx], 1e-9)
 
 
 def test_sole_boxes_lie_on_the_contact_frames_and_robot_stands_on_the_floor(icub):

@@ -1,11 +1,10 @@
 """Motor-coefficient identification (eq. 3): recovery, the two solvers, noise, identifiability, bad logs, CLI."""
 
+import contextlib
 import dataclasses
+import io
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +14,6 @@ import pytest
 from identification import motors as IM
 from wbc_jax import actuation as A
 
-ROOT = Path(__file__).resolve().parents[1]
 RIGHT_LEG = ("r_hip_pitch", "r_hip_roll", "r_hip_yaw", "r_knee", "r_ankle_pitch", "r_ankle_roll")
 TORSO = A.ICUB_TORSO_JOINTS
 
@@ -307,10 +305,12 @@ def test_log_file_round_trip_and_file_errors(tmp_path, small_log):
 # --- command line --------------------------------------------------------------------------------
 
 def _cli(*args):
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               JAX_DISABLE_MOST_OPTIMIZATIONS="0")  # optimized, as the module (_optimized)
-    return subprocess.run([sys.executable, "-m", "identification.motors", *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=300)
+    """``(exit code, stdout, stderr)`` of ``python -m identification.motors ARGS``, run in this
+    process through its ``main`` (the module's fits run optimized: :func:`_optimized`)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = IM.main([str(a) for a in args])
+    return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def test_cli_end_to_end(tmp_path, tr, setup, icub):
