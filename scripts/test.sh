@@ -3,4 +3,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup-env.sh test
-exec python -m pytest -n 2 --dist loadfile -q "$@"
+exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder -q "$@"

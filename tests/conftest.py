@@ -159,3 +159,20 @@ def run_notebook(path, results, monkeypatch):
                             ).execute()
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
     assert not errors, errors[0].get("evalue")
+
+
+# The order in which the test files are handed to the two workers (scripts/test.sh: ``-n 2 --dist
+# loadfile --no-loadscope-reorder``; each file runs whole on one worker): the longest first, so
+# that the last files to finish are short ones. test_cli.py leads: it starts its slow examples in
+# subprocesses when it starts, and they then run beside every other file. The rest by their CPU
+# time on a 2-core machine (files not named here come last, in collection order).
+FILE_ORDER = ("test_cli.py", "test_sweep.py", "test_identification.py", "test_stop_at_fall.py",
+              "test_dynamics_identities.py", "test_closed_loop_actuation.py", "test_motor_fitting.py",
+              "test_control.py", "test_estimation.py", "test_counterexample.py", "test_qp_tsid.py",
+              "test_contacts.py", "test_qp.py", "test_warp_plant.py", "test_models.py", "test_errors.py",
+              "test_dynamics_reference.py", "test_actuation.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(FILE_ORDER)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # (stable: each file keeps its order)

@@ -8,6 +8,8 @@ and including the period of its fall. The MuJoCo C baseline stops at the fall to
 the same simulated time.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -50,14 +52,24 @@ def runs():
     return dict(d=d_stop, table=table, P=P, keys=keys, base=b_stop, metrics=metrics, logs=logs)
 
 
+def _fold_traced(base, p, key, logs, n):
+    _, _, reducer = rollout_inputs(base, p, key)
+
+    def body(k, acc):
+        new = reducer.update(acc, jax.tree_util.tree_map(lambda x: x[k], logs))
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(k < n, a, b), new, acc)
+
+    T = jax.tree_util.tree_leaves(logs)[0].shape[0]
+    return reducer.finalize(jax.lax.fori_loop(0, T, body, reducer.init()))
+
+
+_FOLDS = {}  # id(base): the jitted fold (one compilation for every row and every n)
+
+
 def _fold(base, p, key, logs, n):
     """The reducer of the rollout folded over its first ``n`` logged control periods."""
-    _, _, reducer = rollout_inputs(base, p, key)
-    upd = jax.jit(reducer.update)
-    acc = reducer.init()
-    for k in range(n):
-        acc = upd(acc, jax.tree_util.tree_map(lambda x: jnp.asarray(x[k]), logs))
-    return jax.tree_util.tree_map(np.asarray, reducer.finalize(acc))
+    fold = _FOLDS.setdefault(id(base), jax.jit(functools.partial(_fold_traced, base)))
+    return jax.tree_util.tree_map(np.asarray, fold(p, key, jax.tree_util.tree_map(jnp.asarray, logs), n))
 
 
 def _row(tree, r):
