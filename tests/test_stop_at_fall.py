@@ -49,10 +49,12 @@ def runs():
 
     metrics = jax.tree_util.tree_map(np.asarray, compiled(rollout_metrics, b_stop)(P, keys))
     logs = jax.tree_util.tree_map(np.asarray, compiled(rollout_logs, b_full)(P, keys))
-    return dict(d=d_stop, table=table, P=P, keys=keys, base=b_stop, metrics=metrics, logs=logs)
+    fold = jax.jit(functools.partial(_fold_traced, b_stop))  # (one compilation for every row and horizon)
+    return dict(d=d_stop, table=table, P=P, keys=keys, base=b_stop, metrics=metrics, logs=logs, fold=fold)
 
 
 def _fold_traced(base, p, key, logs, n):
+    """The reducer of the rollout folded over its first ``n`` logged control periods (traced)."""
     _, _, reducer = rollout_inputs(base, p, key)
 
     def body(k, acc):
@@ -63,13 +65,10 @@ def _fold_traced(base, p, key, logs, n):
     return reducer.finalize(jax.lax.fori_loop(0, T, body, reducer.init()))
 
 
-_FOLDS = {}  # id(base): the jitted fold (one compilation for every row and every n)
-
-
-def _fold(base, p, key, logs, n):
-    """The reducer of the rollout folded over its first ``n`` logged control periods."""
-    fold = _FOLDS.setdefault(id(base), jax.jit(functools.partial(_fold_traced, base)))
-    return jax.tree_util.tree_map(np.asarray, fold(p, key, jax.tree_util.tree_map(jnp.asarray, logs), n))
+def _fold(runs, r, logs, n):
+    """The reducer of rollout ``r`` folded over the first ``n`` control periods of ``logs``."""
+    p, key = _row(runs["P"], r), runs["keys"][r]
+    return jax.tree_util.tree_map(np.asarray, runs["fold"](p, key, jax.tree_util.tree_map(jnp.asarray, logs), n))
 
 
 def _row(tree, r):
@@ -110,7 +109,7 @@ def test_standing_rollout_is_unchanged_and_fallen_one_stops_at_its_fall(runs):
     stand, fall = PUSHES.index(0.0), PUSHES.index(16.0)
     # the standing rollout: the metrics of the whole run
     assert not met["fell"][stand]
-    full = _fold(base, _row(runs["P"], stand), runs["keys"][stand], _row(logs, stand), n)
+    full = _fold(runs, stand, _row(logs, stand), n)
     for k in METRICS:
         np.testing.assert_allclose(met[k][stand], full[k], rtol=1e-9, atol=1e-12, err_msg=k)
     # the fallen rollout: the metrics up to its fall
@@ -121,8 +120,8 @@ def test_standing_rollout_is_unchanged_and_fallen_one_stops_at_its_fall(runs):
     lf = _row(logs, fall)
     h = lf["base_height"]
     assert h[k_fall - 1] < h[0] - 0.1 <= h[k_fall - 2]  # the full run falls at the same period
-    upto = _fold(base, _row(runs["P"], fall), runs["keys"][fall], lf, k_fall)
-    after = _fold(base, _row(runs["P"], fall), runs["keys"][fall], lf, n)
+    upto = _fold(runs, fall, lf, k_fall)
+    after = _fold(runs, fall, lf, n)
     for k in METRICS:
         np.testing.assert_allclose(met[k][fall], upto[k], rtol=1e-9, atol=1e-12, err_msg=k)
     assert after["fall_time_s"] == pytest.approx(t_fall)
