@@ -18,7 +18,9 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # inherit it). Set it to 0 to test the optimized programs.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
+import contextlib  # noqa: E402
 import importlib.util  # noqa: E402
+import io  # noqa: E402
 
 if importlib.util.find_spec("warp") is not None:
     # MuJoCo Warp's kernels, compiled for the CPU by the tests (once per machine, cached by
@@ -142,6 +144,14 @@ class _Jitted:
 
 
 jitted = _Jitted()
+
+
+def call_main(main, argv):
+    """``(exit code, stdout, stderr)`` of a command-line ``main(argv)`` run in this process."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
 
 
 def run_notebook(path, results, monkeypatch):

@@ -10,9 +10,7 @@ what the commands wrote (``WBC_JAX_RESULTS``) at their reduced size (``WBC_JAX_N
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import io
 import json
 import os
 import shlex
@@ -25,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import run_notebook
+from tests.conftest import call_main, run_notebook
 
 from wbc_jax import cli
 
@@ -66,10 +64,7 @@ def _env():
 
 def call(*argv):
     """``(exit code, stdout, stderr)`` of ``wbc-jax argv`` in this process."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = cli.main([str(a) for a in argv])
-    return code, out.getvalue(), err.getvalue()
+    return call_main(cli.main, argv)
 
 
 def example(*path) -> list:

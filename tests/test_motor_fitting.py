@@ -1,10 +1,7 @@
 """Motor-coefficient identification (eq. 3): recovery, the two solvers, noise, identifiability, bad logs, CLI."""
 
-import contextlib
 import dataclasses
-import io
 import json
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +10,8 @@ import pytest
 
 from identification import motors as IM
 from wbc_jax import actuation as A
+
+from tests.conftest import call_main
 
 RIGHT_LEG = ("r_hip_pitch", "r_hip_roll", "r_hip_yaw", "r_knee", "r_ankle_pitch", "r_ankle_roll")
 TORSO = A.ICUB_TORSO_JOINTS
@@ -307,10 +306,7 @@ def test_log_file_round_trip_and_file_errors(tmp_path, small_log):
 def _cli(*args):
     """``(exit code, stdout, stderr)`` of ``python -m identification.motors ARGS``, run in this
     process through its ``main`` (the module's fits run optimized: :func:`_optimized`)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = IM.main([str(a) for a in args])
-    return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
+    return call_main(IM.main, args)
 
 
 def test_cli_end_to_end(tmp_path, tr, setup, icub):
@@ -323,9 +319,9 @@ def test_cli_end_to_end(tmp_path, tr, setup, icub):
     log = IM.simulate_log(sub, true.select(idx), t, thd, tau[:, idx])
     lp = IM.save_log(tmp_path / "log.npz", log)
     out = tmp_path / "params.json"
-    r = _cli("--log", lp, "--robot", "iCubGazeboV2_5", "--out", out)
-    assert r.returncode == 0, r.stderr
-    assert "r_knee.kvn" in r.stdout
+    code, stdout, stderr = _cli("--log", lp, "--robot", "iCubGazeboV2_5", "--out", out)
+    assert code == 0, stderr
+    assert "r_knee.kvn" in stdout
     doc = json.loads(out.read_text())
     assert doc["robot"] == icub.name and doc["format_version"] == A.FORMAT_VERSION
     assert list(doc["motors"]) == list(sub.motor_names)
@@ -347,11 +343,11 @@ def test_cli_end_to_end(tmp_path, tr, setup, icub):
     v = log.voltages.copy()
     v[123, 2] = np.nan
     bp = IM.save_log(tmp_path / "bad.npz", dataclasses.replace(log, voltages=v))
-    r = _cli("--log", bp, "--robot", "iCubGazeboV2_5", "--out", out)
-    assert r.returncode == 2 and "rows 123" in r.stderr and "r_hip_yaw" in r.stderr
+    code, _, stderr = _cli("--log", bp, "--robot", "iCubGazeboV2_5", "--out", out)
+    assert code == 2 and "rows 123" in stderr and "r_hip_yaw" in stderr
     assert out.read_text() == before
-    r = _cli("--log", bp, "--robot", "iCubGazeboV2_5", "--out", tmp_path / "new.json", "--drop-nonfinite")
-    assert r.returncode == 0, r.stderr
+    code, _, stderr = _cli("--log", bp, "--robot", "iCubGazeboV2_5", "--out", tmp_path / "new.json", "--drop-nonfinite")
+    assert code == 0, stderr
     assert json.loads((tmp_path / "new.json").read_text())["fit"]["dropped_rows"] == 1
 
 
