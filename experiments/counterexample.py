@@ -1,6 +1,6 @@
 """The global-CoP counterexample of Nori et al. 2015 (Section 2.3.3, Appendix B), computed and simulated.
 
-The system of Figure A1 (:mod:`models.counterexample`): two feet on flat ground joined by
+The system of Figure A1 (:mod:`experiments.counterexample_model`): two feet on flat ground joined by
 two links, symmetric joint torques ``(tau_1, tau_2, tau_3) = (tau, 0, -tau)``. The paper
 shows that the global CoP (GCoP, Section 2.3.1) stays at the centre for every ``tau``, while
 each foot's FRI (Section 2.2.3) moves linearly with ``tau`` and leaves its support polygon at
@@ -58,7 +58,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from models.counterexample import CounterexampleParams, counterexample_model
+from experiments.counterexample_model import CounterexampleParams, counterexample_model
 from wbc_jax._jsonfile import write_report
 from wbc_jax.errors import ModelError, ShapeError
 

@@ -53,6 +53,7 @@ import numpy as np
 from mujoco import mjx
 
 from identification.base_parameters import IdentificationError, joint_limits
+from identification.noise import NoiseModel
 
 __all__ = ["FourierExcitation", "random_fourier_excitation", "perturb_parameters", "PolePlant", "pole_plant",
            "simulate_excitation", "NoiseModel", "add_noise"]
@@ -199,9 +200,9 @@ def pole_plant(robot_name="iCubGazeboV2_5", parameters=None, base_pose=None) -> 
     """The pole-mounted plant of an ``icub-models`` robot with inertial ``parameters``
     (n_bodies, 10) in the floating robot's ``body_names`` order (default: CAD), the root link
     at ``base_pose = (position, quaternion wxyz)`` (default: the model's standing pose)."""
-    import models
     import wbc_jax
     from wbc_jax.robot import mujoco_inertials_from_parameters, robot_from_mujoco
+    from wbc_jax.robot.generate import generate
 
     floating = wbc_jax.load_robot(robot_name)
     if str(robot_name).lower().endswith((".xml", ".mjcf")):
@@ -216,7 +217,7 @@ def pole_plant(robot_name="iCubGazeboV2_5", parameters=None, base_pose=None) -> 
         for k in list(spec.keys):  # keyframes hold the free joint's 7 coordinates
             spec.delete(k)
     else:
-        spec = mujoco.MjSpec.from_string(models.generate(robot_name, floating_base=False, scene="none"))
+        spec = mujoco.MjSpec.from_string(generate(robot_name, floating_base=False, scene="none"))
     for s in list(spec.sensors):
         if s.type == mujoco.mjtSensor.mjSENS_TOUCH:
             spec.delete(s)
@@ -400,41 +401,6 @@ def simulate_excitation(plant: PolePlant, excitations, duration, record_every=10
 
 
 # --- noise -----------------------------------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class NoiseModel:
-    """Standard deviations of white Gaussian noise added to a dataset (:func:`add_noise`).
-
-    Defaults, assumed for the iCub (documented choices, not measured here):
-
-    * F/T sensors: ``ft_force`` 0.5 N and ``ft_torque`` 0.02 N m per axis (the levels the
-      estimation experiments of this project use; the iCub's strain-gauge sensors are of
-      that order once their offsets are removed);
-    * encoders: ``joint_position`` 5e-4 rad (0.03 deg, a 14-bit absolute encoder's
-      quantization is 3.8e-4 rad); ``joint_velocity`` 5e-3 rad/s and ``joint_acceleration``
-      0.05 rad/s^2: what remains after the filtering that gives velocities and accelerations
-      from the encoders;
-    * ``generalized_forces``: ``base_force`` 1 N, ``base_torque`` 0.05 N m, ``joint_torque``
-      0.05 N m (only used when a dataset carries them).
-    """
-
-    ft_force: float = 0.5
-    ft_torque: float = 0.02
-    joint_position: float = 5e-4
-    joint_velocity: float = 5e-3
-    joint_acceleration: float = 0.05
-    base_force: float = 1.0
-    base_torque: float = 0.05
-    joint_torque: float = 0.05
-
-    def ft_std(self) -> np.ndarray:
-        """(6,) ``[force (3); torque (3)]`` std of one F/T reading."""
-        return np.array([self.ft_force] * 3 + [self.ft_torque] * 3)
-
-    def generalized_force_std(self, n_joints) -> np.ndarray:
-        """(6 + n,) std of ``generalized_forces``."""
-        return np.array([self.base_force] * 3 + [self.base_torque] * 3 + [self.joint_torque] * n_joints)
-
 
 def add_noise(dataset, noise: NoiseModel = NoiseModel(), seed=0):
     """A copy of ``dataset`` with white Gaussian noise of ``noise`` on the joint positions,

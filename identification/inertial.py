@@ -55,7 +55,7 @@ Fitting
 Measurements ``y`` (T samples, the rows of the measured blocks), regressor ``Y`` (exactly
 linear, :mod:`identification.base_parameters`), known external wrenches giving a constant
 ``offset``; each row is divided by its noise standard deviation ``sigma`` (whitening, defaults
-of :class:`identification.excitation.NoiseModel`). One jitted, chunked pass over the samples
+of :class:`identification.noise.NoiseModel`). One jitted, chunked pass over the samples
 (:func:`regressor_statistics`, batched with ``vmap``) reduces the whole dataset to the
 triangular factor ``R`` of the QR decomposition of ``[W Y | W (y - offset)]``, so that for every
 ``pi``::
@@ -90,7 +90,7 @@ Command line::
 
 fits (physically consistent by default; ``--method base`` writes the least-squares base
 parameters completed by the full set closest to CAD) and writes the parameter file of
-:mod:`identification.parameter_file`, loadable with ``wbc_jax.load_robot(NAME,
+:mod:`wbc_jax.robot.parameter_file`, loadable with ``wbc_jax.load_robot(NAME,
 parameters=PARAMS.json)``. Bad input exits with status 2 and a message, without touching
 ``--out``.
 """
@@ -112,7 +112,8 @@ import optax
 
 from identification.base_parameters import (BLOCKS, IdentificationError, base_parameters, batched_regressor, block_rows,
                                             iterate_chunks, joint_limits, measurement_offset, resolve_blocks)
-from identification.parameter_file import physical_consistency, save_inertial_parameters
+from identification.noise import NoiseModel
+from wbc_jax.robot.parameter_file import physical_consistency, save_inertial_parameters
 from wbc_jax import RobotState
 from wbc_jax import dynamics as D
 from wbc_jax import estimation as E
@@ -314,14 +315,13 @@ def prepare_dataset(robot, ds: InertialDataset, *, blocks=None, noise=None, cond
 
     Args:
       blocks: measurement blocks to use (default: every block the dataset measures).
-      noise: a :class:`identification.excitation.NoiseModel` (the row weights; default levels).
+      noise: a :class:`identification.noise.NoiseModel` (the row weights; default levels).
       condition: ``"auto"`` (fixed if the base never moves), ``"fixed"`` (the base at its mean
         pose, its logged motion, at most ``FIXED_MAX_MOTION``, ignored) or ``"floating"``.
       drop_nonfinite: remove rows with NaN/inf instead of raising.
       check_units: check joint positions against the limits and velocities against the
         positions' derivative (set False for shuffled samples that are not a trajectory).
     """
-    from identification.excitation import NoiseModel
 
     noise = NoiseModel() if noise is None else noise
     if not isinstance(ds, InertialDataset):
@@ -1145,7 +1145,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     limit_blas_threads(1)
-    from identification.excitation import NoiseModel
     from wbc_jax import load_robot
 
     kw = {k: v for k, v in (("ft_force", a.ft_force_std), ("ft_torque", a.ft_torque_std),

@@ -1,8 +1,6 @@
-"""Robot models: MJCF generated from official robot descriptions, and scenes.
+"""Robot descriptions (``*.toml``, one per robot; format in :mod:`wbc_jax.robot.description`).
 
-``models.generate(name_or_path, **options)`` returns the MJCF text of a robot;
-``python -m models.build`` writes them to files (the form to carry to a machine without the
-description packages). See :mod:`models.mjcf` for what the generation does.
+This folder holds data: the library finds the descriptions here (and in the folders of
+``WBC_JAX_ROBOT_PATH``) without importing this package. Generated MJCF models go to
+``models/build/`` (``wbc-jax models build``).
 """
-
-from models.generate import ICUB_HOME, SCENES, generate  # noqa: F401

@@ -25,7 +25,7 @@ import pytest
 
 from tests.conftest import call_main, run_notebook
 
-from wbc_jax import cli
+from wbc_jax_cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(tempfile.mkdtemp(prefix="wbc_jax_cli_"))  # the examples' results/ (shared with the notebooks)
@@ -93,7 +93,7 @@ JOBS = {  # name: the examples it runs, in order, in one process
     "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "closed-loop"),
                 ("bench", "identification"), ("run", "actuation-study")],
 }
-RUNNER = ("import sys, json\nfrom wbc_jax.cli import main\nfor argv in json.loads(sys.argv[1]):\n"
+RUNNER = ("import sys, json\nfrom wbc_jax_cli.main import main\nfor argv in json.loads(sys.argv[1]):\n"
           "    code = main(argv)\n    print('EXIT', code, flush=True)\n    if code:\n        sys.exit(code)\n")
 
 
@@ -194,7 +194,7 @@ def test_identify_examples():
     code, argvs, log = job("identify")
     assert code == 0 and log.count("EXIT 0") == 4, log[-3000:]
     import wbc_jax
-    from identification import parameter_file as PF
+    from wbc_jax.robot import parameter_file as PF
 
     argv = argvs[1]
     params = Path(argv[argv.index("--out") + 1])
@@ -424,7 +424,7 @@ def test_bad_input_one_line_error_and_exit_code(tmp_path):
 
 
 def test_bad_input_in_a_real_process_has_no_traceback(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "wbc_jax.cli", "identify", "inertial", "--data", str(tmp_path / "x.npz"),
+    r = subprocess.run([sys.executable, "-m", "wbc_jax_cli", "identify", "inertial", "--data", str(tmp_path / "x.npz"),
                         "--robot", "iCubGazeboV2_5", "--out", str(tmp_path / "p.json")], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == cli.EXIT_INPUT and r.stderr.strip().splitlines() == [
@@ -432,7 +432,7 @@ def test_bad_input_in_a_real_process_has_no_traceback(tmp_path):
     import jax
 
     if jax.default_backend() == "cpu":  # a fresh process asked for a GPU it does not have
-        r = subprocess.run([sys.executable, "-m", "wbc_jax.cli", "run", "double-support", "--device", "gpu", "--out",
+        r = subprocess.run([sys.executable, "-m", "wbc_jax_cli", "run", "double-support", "--device", "gpu", "--out",
                             str(tmp_path / "a")], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
         assert r.returncode == cli.EXIT_ENV and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert r.stderr.startswith("error: --device gpu: no GPU here") and not (tmp_path / "a").exists()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from experiments import counterexample as ce
-from models.counterexample import (CounterexampleParams, build_counterexample_mjcf, counterexample_model,
+from experiments.counterexample_model import (CounterexampleParams, build_counterexample_mjcf, counterexample_model,
                                    counterexample_xml)
 from wbc_jax.errors import ModelError, ShapeError
 

@@ -32,7 +32,7 @@ def test_missing_and_malformed_descriptions(tmp_path):
                      "<parent link='a'/><child link='b'/></joint></robot>")
     with pytest.raises(ModelError, match="unsupported type 'planar'"):
         wbc_jax.load_robot(weird)
-    with pytest.raises(UnknownNameError, match="icub-models robot 'iCubNowhere'"):
+    with pytest.raises(UnknownNameError, match="iCub robot 'iCubNowhere'"):
         wbc_jax.load_robot("iCubNowhere")
     with pytest.raises(UnknownNameError, match="joint to lock 'l_elbw'"):
         wbc_jax.load_robot("iCubGazeboV2_5", locked_joints=("l_elbw",))

@@ -16,7 +16,7 @@ import wbc_jax
 from identification import base_parameters as BP
 from identification import excitation as X
 from identification import inertial as I
-from identification import parameter_file as PF
+from wbc_jax.robot import parameter_file as PF
 from tests.conftest import random_state
 from wbc_jax import dynamics as D
 from wbc_jax import estimation as E
@@ -141,10 +141,10 @@ def test_base_parameters_of_small_models_match_theory(tmp_path):
 def test_pole_plant_from_a_generated_mjcf_equals_the_urdf_one(tmp_path, cad):
     """The pole plant built from a floating-base MJCF file (how it runs without icub-models)
     has the same dynamics and F/T readings as the one generated from the URDF."""
-    import models
+    from wbc_jax.robot.generate import generate
 
     path = tmp_path / "icub.xml"
-    path.write_text(models.generate(ROBOT, scene="flat"))
+    path.write_text(generate(ROBOT, scene="flat"))
     true = X.perturb_parameters(cad, seed=3)
     plants = [X.pole_plant(ROBOT, true), X.pole_plant(str(path), true)]
     out = []
@@ -160,7 +160,7 @@ def test_pole_plant_from_a_generated_mjcf_equals_the_urdf_one(tmp_path, cad):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     with pytest.raises(X.IdentificationError, match="free joint"):
         fixed = tmp_path / "fixed.xml"
-        fixed.write_text(models.generate(ROBOT, floating_base=False, scene="none"))
+        fixed.write_text(generate(ROBOT, floating_base=False, scene="none"))
         X.pole_plant(str(fixed))
 
 

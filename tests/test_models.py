@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-import models
+from wbc_jax.robot.generate import generate
 import wbc_jax
 from tests.conftest import assert_rel, jitted as D, random_state
 from wbc_jax import RobotState
@@ -142,7 +142,7 @@ def test_sole_boxes_lie_on_the_contact_frames_and_robot_stands_on_the_floor(icub
 
 
 def test_table_scene_puts_a_table_under_the_forearms():
-    m = mujoco.MjModel.from_xml_string(models.generate(scene="table"))
+    m = mujoco.MjModel.from_xml_string(generate(scene="table"))
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
     mujoco.mj_forward(m, d)
@@ -199,7 +199,7 @@ def test_another_real_humanoid_through_the_same_path():
 
 def test_generated_mjcf_round_trips_through_a_file(tmp_path, icub):
     path = tmp_path / "icub.xml"
-    path.write_text(models.generate())
+    path.write_text(generate())
     r = wbc_jax.load_robot(path)
     assert r.joint_names == icub.joint_names and r.ft_sensor_names == icub.ft_sensor_names
     s = RobotState.zero(r)

@@ -448,7 +448,7 @@ def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
     reads the summary, the columns and the maps, and checks the metric means against the summary."""
     from tests.conftest import run_notebook
 
-    from wbc_jax import cli
+    from wbc_jax_cli import main as cli
 
     shutil.copytree(ref[0], tmp_path / "sweep")
     # `wbc-jax sweep` with the reference's design on the finished folder: it resumes, computes nothing

@@ -1,4 +1,4 @@
-"""``load_robot``: an icub-models name, a URDF or an MJCF file -> :class:`Robot`."""
+"""``load_robot``: a described robot's name, a URDF or an MJCF file -> :class:`Robot`."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 from mujoco import mjx
 
 from wbc_jax.errors import ModelError
+from wbc_jax.robot.generate import DEFAULT_ROBOT, generate
+from wbc_jax.robot.parameter_file import load_inertial_parameters
 from wbc_jax.robot.robot import FTSensor, Robot, RobotInfo, inertial_parameters_from_mujoco
-
-DEFAULT_ROBOT = "iCubGazeboV2_5"
 
 
 def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base: bool = True,
@@ -21,15 +21,16 @@ def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base
     """Load a robot.
 
     Args:
-      name_or_path: an ``icub-models`` name (default ``"iCubGazeboV2_5"``), a ``.urdf`` path
-        (converted by :func:`models.generate`) or an MJCF ``.xml`` path (loaded as is; F/T
-        sensors are recovered from the ``ft:<name>`` custom text fields the generator
-        writes).
+      name_or_path: a robot name served by a robot description (default
+        ``"iCubGazeboV2_5"``; :mod:`wbc_jax.robot.description`), a ``.urdf`` path (converted
+        by :func:`wbc_jax.robot.generate.generate`, with the description it matches) or an
+        MJCF ``.xml`` path (loaded as is; F/T sensors are recovered from the ``ft:<name>``
+        custom text fields the generator writes).
       floating_base: URDF only: add a free joint on the root link.
       locked_joints: URDF only: ``{joint_or_group: angle}`` or names to lock at 0.
       scene: URDF only: ``"none"``, ``"flat"`` (ground) or ``"table"``.
-      parameters: an inertial-parameter file (:mod:`identification.parameter_file`, e.g. from
-        ``python -m identification.inertial``): the robot's ``inertial_params`` (used by every
+      parameters: an inertial-parameter file (:mod:`wbc_jax.robot.parameter_file`, e.g. from
+        ``wbc-jax identify inertial``): the robot's ``inertial_params`` (used by every
         dynamics, estimation and control function) are those of the file. A file for another
         robot, or whose bodies differ from the model's, or with physically inconsistent bodies,
         is refused. ``robot.mj_model`` keeps the model's own values (write the parameters into
@@ -47,18 +48,12 @@ def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base
             raise ModelError(f"{p}: MuJoCo cannot load it: {e}") from e
         robot = robot_from_mujoco(m, name=p.stem, source=str(p))
     else:
-        import models
-
-        xml = models.generate(name_or_path, floating_base=floating_base, locked_joints=locked_joints, scene=scene)
+        xml = generate(name_or_path, floating_base=floating_base, locked_joints=locked_joints, scene=scene)
         m = mujoco.MjModel.from_xml_string(xml)
         robot = robot_from_mujoco(m, name=m.names[:m.names.index(b"\0")].decode() or str(name_or_path),
                                   source=str(name_or_path))
     if parameters is None:
         return robot
-    # the file format lives with the identification code that writes it (imported lazily; the
-    # reader depends only on NumPy and wbc_jax.errors)
-    from identification.parameter_file import load_inertial_parameters
-
     pi = load_inertial_parameters(parameters, robot)
     return robot.with_inertial_parameters(jnp.asarray(pi, dtype=robot.inertial_params.dtype))
 

@@ -28,7 +28,7 @@ A body is *physically consistent* when its pseudo-inertia ``J = [[Sigma, m c], [
 semi-definite: positive mass and principal moments about the CoM that are non-negative and
 satisfy the triangle inequalities. :func:`load_inertial_parameters` refuses inconsistent
 bodies unless asked not to (a model for control or simulation must be physical; a file from
-the base-parameter method may not be, see :mod:`identification.inertial`).
+the base-parameter method may not be).
 
 Files are written atomically (a temporary file, then a rename). A file written for another
 robot is refused (:class:`RobotMismatchError`), as is a file that lacks bodies of the robot or

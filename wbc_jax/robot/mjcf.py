@@ -23,11 +23,13 @@ What the generator does, and why:
   parent link frame. The URDF ``<measure_direction>`` is recorded in a custom text field
   ``ft:<name>`` and applied by :class:`wbc_jax.robot.FTSensor` (MuJoCo itself always reports
   the wrench exerted by the parent side on the child side).
-* **Collision geometry** is whatever primitive ``geoms`` the caller passes (see
-  :mod:`models.icub`); all robot geoms collide with the environment and never with each other.
+* **Collision geometry** is whatever primitive ``geoms`` the caller passes (the generator,
+  :mod:`wbc_jax.robot.generate`, makes them from a robot description); all robot geoms collide
+  with the environment and never with each other.
 * **Skin**: each ``skins`` capsule becomes a site and a MuJoCo ``touch`` sensor of the same
-  name (the sum of normal contact forces inside it): the contact flag of the iCub's skin.
-* **One torque actuator** (``<motor>``, gear 1, limited to the URDF effort) per movable joint.
+  name (the sum of normal contact forces inside it): a tactile skin's contact flag.
+* **One torque actuator** (``<motor>``, gear 1, limited to the URDF effort or to
+  ``effort_limits``) per movable joint.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from models.urdf import MOVABLE_JOINT_TYPES, Joint, UrdfRobot
+from wbc_jax.robot.urdf import MOVABLE_JOINT_TYPES, Joint, UrdfRobot
 from wbc_jax.errors import ModelError, UnknownNameError
 from wbc_jax.spatial.numpy_frames import Transform, axis_angle_to_matrix
 
@@ -71,6 +73,7 @@ class MjcfOptions:
     timestep: float = 0.001
     integrator: str = "implicitfast"
     root_height: float = 0.0
+    effort_limits: dict = dataclasses.field(default_factory=dict)  # {joint: N m}, replacing the URDF effort
 
 
 def _fmt(v) -> str:
@@ -238,8 +241,9 @@ def build_mjcf(urdf: UrdfRobot, options: MjcfOptions = MjcfOptions(), model_name
     for b in bodies.values():
         if b.joint is not None:
             attrs = {"name": b.joint.name, "joint": b.joint.name, "gear": "1"}
-            if b.joint.effort:
-                attrs["ctrlrange"] = _fmt([-b.joint.effort, b.joint.effort])
+            effort = options.effort_limits.get(b.joint.name, b.joint.effort)
+            if effort:
+                attrs["ctrlrange"] = _fmt([-effort, effort])
             ET.SubElement(act, "motor", **attrs)
     if not len(sensor):
         mj.remove(sensor)

@@ -68,7 +68,7 @@ import xml.etree.ElementTree as ET
 
 import mujoco
 
-from models.mjcf import ENV_COLLISION, ROBOT_COLLISION, to_string
+from wbc_jax.robot.mjcf import ENV_COLLISION, ROBOT_COLLISION, to_string
 from wbc_jax.errors import ModelError
 
 GRAVITY = 9.81
