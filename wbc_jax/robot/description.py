@@ -64,10 +64,16 @@ class ContactSpec:
     offset: float = 0.0
     thickness: float = 0.01
     box: str | None = None
+    geoms: tuple[str, ...] = ()  # collision geoms of the contact (a foot: its box; a hand: its capsules)
+    joints: str | None = None  # a hand: the [groups] entry of its arm's joints
 
     @property
     def box_name(self) -> str:
         return self.box or f"{self.frame}_box"
+
+    @property
+    def geom_names(self) -> tuple[str, ...]:
+        return self.geoms or ((self.box_name,) if self.kind == "foot" else ())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,7 +250,8 @@ def read_description(path: str | os.PathLike) -> RobotDescription:
     contacts = []
     for i, c in enumerate(data.get("contacts", [])):
         cw = f"{w} contacts[{i}]"
-        _check_keys(c, {"name", "kind", "frame", "link", "geometry", "rectangle", "offset", "thickness", "box"}, cw)
+        _check_keys(c, {"name", "kind", "frame", "link", "geometry", "rectangle", "offset", "thickness", "box", "geoms",
+                        "joints"}, cw)
         for k in ("name", "kind", "frame"):
             if not isinstance(c.get(k), str):
                 raise ModelError(f"{cw}: '{k}' is missing")
@@ -265,7 +272,8 @@ def read_description(path: str | os.PathLike) -> RobotDescription:
                     raise ModelError(f"{cw}.rectangle {list(rect)}: needs x_min < x_max and y_min < y_max")
         contacts.append(ContactSpec(name=c["name"], kind=c["kind"], frame=c["frame"], link=c.get("link"),
                                     geometry=geometry, rectangle=rect, offset=float(c.get("offset", 0.0)),
-                                    thickness=float(c.get("thickness", 0.01)), box=c.get("box")))
+                                    thickness=float(c.get("thickness", 0.01)), box=c.get("box"),
+                                    geoms=tuple(c.get("geoms", ())), joints=c.get("joints")))
     names = [c.name for c in contacts]
     if len(set(names)) != len(names):
         raise ModelError(f"{w}: contact names repeat: {names}")
@@ -314,6 +322,9 @@ def check_against_urdf(desc: RobotDescription, urdf) -> None:
         for what, name in (("frame", c.frame), ("link", c.link)):
             if name is not None and name not in urdf.links:
                 raise UnknownNameError(f"{where}: contact {c.name!r} {what}", name, urdf.links)
+    for c in desc.contacts:
+        if c.joints is not None and c.joints not in desc.groups:
+            raise UnknownNameError(f"{where}: contact {c.name!r} joints (a [groups] entry)", c.joints, desc.groups)
     for link in desc.capsule_links:
         if link not in urdf.links:
             raise UnknownNameError(f"{where}: capsule link", link, urdf.links)

@@ -100,6 +100,8 @@ def generate(name_or_path=DEFAULT_ROBOT, *, floating_base: bool = True, locked_j
     opts = MjcfOptions(floating_base=floating_base, locked_joints=locked, geoms=tuple(geoms), extra_sites=sites,
                        skins=skins, effort_limits=dict(desc.torque_limits) if desc else {})
     root = build_mjcf(urdf, opts, model_name=name)
+    if desc is not None:
+        _write_description_fields(root, desc, locked)
     # Put the robot on the ground: lowest collision point at z = 0 in the zero (or home) posture.
     home = {k: v for k, v in desc.home.items() if k not in locked} if desc else {}
     m = _compile(root)
@@ -117,6 +119,23 @@ def generate(name_or_path=DEFAULT_ROBOT, *, floating_base: bool = True, locked_j
     if scene != "none":
         _add_scene(root, scene, m if floating_base else _compile(root), qpos, desc)
     return to_string(root)
+
+
+def _write_description_fields(root: ET.Element, desc: RobotDescription, locked: dict):
+    """Custom text fields that carry the description into the MJCF, so that a generated file
+    is self-contained: ``contact:<name>`` (kind, frame, geoms, joints of each contact) and
+    ``group:<name>`` (joint groups; locked joints left out). Read back by
+    :func:`wbc_jax.robot.loading.robot_from_mujoco`."""
+    custom = root.find("custom")
+    if custom is None:
+        custom = ET.SubElement(root, "custom")
+    groups = {g: [j for j in joints if j not in locked] for g, joints in desc.groups.items()}
+    for c in desc.contacts:
+        joints = ",".join(groups[c.joints]) if c.joints else ""
+        ET.SubElement(custom, "text", name=f"contact:{c.name}",
+                      data=f"kind={c.kind} frame={c.frame} geoms={','.join(c.geom_names)} joints={joints}")
+    for g, joints in groups.items():
+        ET.SubElement(custom, "text", name=f"group:{g}", data=f"joints={','.join(joints)}")
 
 
 def _with_description_sensors(urdf: UrdfRobot, desc: RobotDescription) -> UrdfRobot:

@@ -13,7 +13,7 @@ from mujoco import mjx
 from wbc_jax.errors import ModelError
 from wbc_jax.robot.generate import DEFAULT_ROBOT, generate
 from wbc_jax.robot.parameter_file import load_inertial_parameters
-from wbc_jax.robot.robot import FTSensor, Robot, RobotInfo, inertial_parameters_from_mujoco
+from wbc_jax.robot.robot import ContactInfo, FTSensor, Robot, RobotInfo, inertial_parameters_from_mujoco
 
 
 def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base: bool = True,
@@ -96,16 +96,22 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
             fpos.append(np.zeros(3))
             frot.append(np.eye(3))
 
-    # F/T sensors from the generator's custom text fields.
-    ft = []
+    # F/T sensors, contacts and joint groups from the generator's custom text fields.
+    ft, contacts, groups = [], [], []
     for t in range(m.ntext):
         tname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_TEXT, t) or ""
-        if not tname.startswith("ft:"):
-            continue
-        sname = tname[3:]
         adr = m.text_adr[t]
         data = m.text_data[adr:adr + m.text_size[t]].decode().rstrip("\0")
         fields = dict(kv.split("=", 1) for kv in data.split())
+        listed = lambda k: tuple(x for x in fields.get(k, "").split(",") if x)  # noqa: E731
+        if tname.startswith("contact:"):
+            contacts.append(ContactInfo(tname[8:], fields["kind"], fields["frame"], listed("geoms"),
+                                        listed("joints")))
+        elif tname.startswith("group:"):
+            groups.append((tname[6:], listed("joints")))
+        if not tname.startswith("ft:"):
+            continue
+        sname = tname[3:]
         ids = []
         for suffix in ("force", "torque"):
             sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, f"{sname}_{suffix}")
@@ -134,7 +140,8 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
         name=name, source=source, mj_model=m, floating_base=floating, joint_names=tuple(joint_names),
         body_names=body_names, frame_names=tuple(names), frame_body=np.asarray(fbody, dtype=np.int32),
         frame_pos=np.asarray(fpos, dtype=float).reshape(-1, 3), frame_rot=np.asarray(frot, dtype=float).reshape(-1, 3, 3),
-        ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1, descendants=desc,
+        ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1, descendants=desc, contacts=tuple(contacts),
+        joint_groups=tuple(groups),
     )
     mx = mjx.put_model(m, impl="jax")
     return Robot.create(mx, jnp.asarray(inertial_parameters_from_mujoco(m)), info)

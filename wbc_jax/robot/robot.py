@@ -235,6 +235,23 @@ def model_fingerprint(m: mujoco.MjModel) -> str:
     return hashlib.sha256(buf.tobytes()).hexdigest()
 
 
+@dataclasses.dataclass(frozen=True)
+class ContactInfo:
+    """A contact of the robot's description, as the generated model carries it.
+
+    ``name``: the frame of the contact surface (a foot: the site on its sole; a hand: its
+    frame); ``kind``: ``"foot"`` or ``"hand"``; ``frame``: the description's frame whose axes
+    the contact uses; ``geoms``: the collision geoms of the contact (a foot's sole box, a
+    hand's capsules, whose skin senses the contact); ``joints``: the joints that hold their
+    posture while the contact is active (a hand's arm)."""
+
+    name: str
+    kind: str
+    frame: str
+    geoms: tuple = ()
+    joints: tuple = ()
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class RobotInfo:
     """Static metadata of a robot. Not traced.
@@ -260,6 +277,12 @@ class RobotInfo:
     descendants: np.ndarray = None  # (nbody, nbody) D[b, i] = 1 if body i is b or below b
     mjx_treedef: Any = None  # tree structure of the MJX model (its static part)
     tree: Any = None  # KinematicTree, built from mj_model (index arrays of the dynamics core)
+    contacts: tuple = ()  # ContactInfo of the robot description, in its order
+    joint_groups: tuple = ()  # ((group name, joint names), ...) of the robot description
+
+    def contacts_of_kind(self, kind: str) -> tuple:
+        """The :class:`ContactInfo` of ``kind`` (``"foot"`` or ``"hand"``), in description order."""
+        return tuple(c for c in self.contacts if c.kind == kind)
 
     def frame_id(self, name: str) -> int:
         try:
@@ -341,6 +364,21 @@ class Robot:
     @property
     def floating_base(self) -> bool:
         return self.info.floating_base
+
+    @property
+    def contacts(self) -> tuple:
+        """The :class:`ContactInfo` of the robot's description (empty without one)."""
+        return self.info.contacts
+
+    def contacts_of_kind(self, kind: str) -> tuple:
+        return self.info.contacts_of_kind(kind)
+
+    def joint_group(self, name: str) -> tuple:
+        """The joints of the description's group ``name`` that the model has."""
+        for g, joints in self.info.joint_groups:
+            if g == name:
+                return joints
+        raise UnknownNameError("joint group", name, [g for g, _ in self.info.joint_groups])
 
     @property
     def n_joints(self) -> int:
