@@ -6,7 +6,7 @@
                                           [--ft-noise 0] [--ft-noise-torque T]
 
 The double-support experiment of :mod:`experiments.double_support` (CoM sinusoid of eq. 18)
-with the motor plant (:class:`experiments.closed_loop.MotorActuation`): the plant's *true*
+with the motor plant (:class:`wbc_jax.actuation.MotorActuation`): the plant's *true*
 coefficients are the nominal ones times independent factors uniform in ``[1 - spread,
 1 + spread]`` (seeded; written to ``DIR/true_motor_parameters.json``), the plant's Coulomb
 sign is smoothed by :func:`wbc_jax.actuation.stable_plant_k_s`, and the controller's eq. 4
@@ -24,7 +24,7 @@ rollout runs the rows, each with other controller coefficients:
   the joint velocities and ``--torque-noise-frac`` times the stall torque (N m) on the joint
   torques; least squares with the torque-noise bias correction
   (:func:`identification.motors.fit_motor_log`), written to ``DIR/fitted_motor_parameters.json`` and loaded
-  back through :func:`experiments.closed_loop.make_motor_actuation`.
+  back through :func:`wbc_jax.actuation.make_motor_actuation`.
 
 ``--diagnostics`` adds rows that take the true coefficients apart from one change each, to
 see what limits the torque tracking: ``d_true_plant_acceleration`` (the estimator fed the
@@ -72,7 +72,7 @@ def simulated_fit(out: Path, robot, tr, true, plant_k_s, *, log_duration=60.0, v
     from identification import motors as IM
     from wbc_jax.actuation import nominal_coefficients
 
-    stall = 1.0 / np.asarray(nominal_coefficients(tr.motor_names).kt)
+    stall = 1.0 / np.asarray(nominal_coefficients(tr).kt)
     t, thd = IM.velocity_sweep(log_duration, 0.01, tr.n)
     tau = IM.torque_excitation(t, 0.3 * stall, seed=seed + 1)
     sigma_tau = torque_noise_frac * stall  # per slot: joint i and motor i share it
@@ -111,15 +111,16 @@ def markdown_table(rows: dict) -> str:
 
 def run(args):
     jax.config.update("jax_enable_x64", True)
-    from experiments.closed_loop import compile_and_run, make_motor_actuation, rollout, true_motor_coefficients
+    from wbc_jax.sim import compile_and_run, rollout
+    from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
     from experiments.double_support import evaluate, setup
-    from wbc_jax.actuation import MotorCoefficients, icub_transmission, nominal_coefficients, save_motor_parameters
+    from wbc_jax.actuation import MotorCoefficients, robot_transmission, nominal_coefficients, save_motor_parameters
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     e = setup(args.robot, duration=args.duration, ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque)
     robot, plant, params, cfg, qpos0, centres = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0", "centres"))
-    tr = icub_transmission(robot)
+    tr = robot_transmission(robot)
     true = true_motor_coefficients(tr, args.true_motor_seed, args.true_motor_spread)
     base = make_motor_actuation(robot, plant, cfg, None, true, sole_centres=centres, qpos=qpos0)
     save_motor_parameters(out / "true_motor_parameters.json", robot, tr, true, transmission=tr,
@@ -129,7 +130,7 @@ def run(args):
                                             velocity_noise=args.velocity_noise,
                                             torque_noise_frac=args.torque_noise_frac, seed=args.true_motor_seed)
     fitted = make_motor_actuation(robot, plant, cfg, params_path, true, sole_centres=centres, qpos=qpos0).coeffs
-    coeffs = {"a_true": true, "b_nominal": nominal_coefficients(tr.motor_names), "b_true_x1.3": true.scaled(1.3),
+    coeffs = {"a_true": true, "b_nominal": nominal_coefficients(tr), "b_true_x1.3": true.scaled(1.3),
               "b_true_x0.7": true.scaled(0.7), "c_fitted": fitted, "d_true_plant_acceleration": true,
               "d_true_friction_x0.98": MotorCoefficients(true.kt, 0.98 * true.kvp, 0.98 * true.kvn, 0.98 * true.kcp,
                                                          0.98 * true.kcn),

@@ -17,7 +17,7 @@ control step), ``qp_solved_fraction`` (control steps whose QP reported solved); 
 rewritten after every batch. ``--qr-unroll U`` sets the controller's
 :data:`wbc_jax.control.tsid.HOUSEHOLDER_UNROLL` (0: fully unrolled; GPU only, the CPU does not
 take the QR path). ``--plant-impl warp`` steps the plant with MuJoCo Warp through MJX
-(:data:`experiments.closed_loop.PLANT_IMPLS`; float32 only, needs ``warp-lang``); every row
+(:data:`wbc_jax.sim.PLANT_IMPLS`; float32 only, needs ``warp-lang``); every row
 then records ``plant_overflow_fraction``, the robots whose contacts ran out of slots (0 expected).
 """
 
@@ -34,7 +34,7 @@ from wbc_jax._jsonfile import write_report
 
 
 def _setup(args):
-    from experiments.closed_loop import make_plant
+    from wbc_jax.sim import make_plant
 
     e, params_for = _experiment(args)
     if args.plant_impl != "jax":
@@ -43,8 +43,9 @@ def _setup(args):
 
 
 def _experiment(args):
-    from experiments.closed_loop import LoopConfig, default_params, make_plant
-    from experiments.double_support import sole_polygons
+    from wbc_jax.sim import LoopConfig, make_plant
+    from wbc_jax.control.controller import default_params
+    from wbc_jax.control import sole_polygons
 
     dtype = jnp.float32 if args.float32 else jnp.float64
     if args.experiment == "four_contacts":
@@ -89,7 +90,7 @@ def run(args):
 def _run(args, qr_unroll):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
-    from experiments.closed_loop import compile_and_run, plant_for_worlds, rollout
+    from wbc_jax.sim import compile_and_run, plant_for_worlds, rollout
     from experiments.double_support import with_qp_iters
     from wbc_jax.control import qp as QP
 
@@ -165,7 +166,7 @@ def main(argv=None):
     ap.add_argument("--out", default="results/closed_loop_benchmark.json")
     args = ap.parse_args(argv)
     if args.plant_impl == "warp":
-        from experiments.closed_loop import warp_unavailable
+        from wbc_jax.sim import warp_unavailable
 
         if not args.float32:
             ap.error("--plant-impl warp runs in float32 (MuJoCo Warp has no float64): add --float32")

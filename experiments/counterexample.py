@@ -450,14 +450,12 @@ def run_experiment(params: CounterexampleParams = CounterexampleParams(), config
 def plot(series: dict, path: Path) -> bool:
     """Write the figure; returns False (and draws nothing) when matplotlib is missing."""
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure  # no pyplot: the caller's backend is left alone
     except ImportError:
         return False
     f = series["formula"]
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig = Figure(figsize=(15, 4.2))
+    ax = fig.subplots(1, 3)
     x = series["taus_static"] / f
     ax[0].plot(x, series["fri"][:, 0], label="FRI left foot")
     ax[0].plot(x, series["fri"][:, 1], label="FRI right foot")
@@ -487,7 +485,6 @@ def plot(series: dict, path: Path) -> bool:
     ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return True
 
 

@@ -16,7 +16,7 @@ the paper's Figures 7 and 8: feet forces and CoM over time; feet CoP within the 
 unless ``--no-render``, ``DIR/filmstrip.png`` and ``DIR/rollout.gif`` (:mod:`wbc_jax.render`).
 
 Actuation (``--actuation``): ``ideal`` (default) delivers the desired joint torques;
-``motor`` closes the loop through the motors (:class:`experiments.closed_loop.MotorActuation`):
+``motor`` closes the loop through the motors (:class:`wbc_jax.actuation.MotorActuation`):
 the controller estimates the joint torques from the six F/T readings (their noise,
 ``--ft-noise`` N on the forces and ``--ft-noise-torque`` N m on the torques, reaches it
 through the estimator), runs eq. 4 with its coefficients (``--motor-params FILE``, a
@@ -73,19 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wbc_jax._jsonfile import write_report
-
-
-def sole_polygons(robot):
-    from wbc_jax.contacts import chebyshev_centre, sole_surface
-
-    out, centres = [], []
-    for side in ("l", "r"):
-        s = sole_surface(robot, side)
-        v = np.asarray(s.vertices)
-        c, _ = chebyshev_centre(jnp.asarray(v))
-        out.append(v)
-        centres.append([float(c[0]), float(c[1]), 0.0])
-    return out, np.asarray(centres)
+from wbc_jax.control.controller import sole_polygons  # noqa: F401 - the experiments' sole polygons
 
 
 def foot_cops(logs, mu=1.0):
@@ -118,6 +106,26 @@ def set_friction(mj_model, mu):
 
 
 SETTLE_S = 1.0  # the CoM reference rests, then moves; the metrics' window starts here
+COM_AMPLITUDE_M = 0.02  # the paper's sinusoid amplitude (eq. 18), for the iCub
+REFERENCE_ROBOT = "iCubGazeboV2_5"  # the robot the paper's amplitude is for
+
+
+def home_com_height(robot) -> float:
+    """Height (m) of the robot's CoM above the ground in its home posture (first keyframe)."""
+    from wbc_jax import RobotState
+    from wbc_jax.dynamics import com_position
+
+    m = robot.mj_model
+    state = RobotState.from_mujoco(robot, m.key_qpos[0], np.zeros(m.nv))
+    return float(np.asarray(com_position(robot, state))[2])
+
+
+def scaled_com_amplitude(robot) -> float:
+    """The paper's CoM amplitude scaled to ``robot``'s size: ``COM_AMPLITUDE_M`` times the
+    ratio of its home CoM height to the iCub's (TALOS: 0.877 m / 0.562 m, 0.031 m)."""
+    import wbc_jax
+
+    return COM_AMPLITUDE_M * home_com_height(robot) / home_com_height(wbc_jax.load_robot(REFERENCE_ROBOT))
 
 
 def bent_knee_posture(mj_model, qpos, bend):
@@ -169,16 +177,20 @@ def bent_knee_posture(mj_model, qpos, bend):
 
 
 def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_error=0.0, ft_noise=0.0,
-          ft_noise_torque=None, dtype=jnp.float64, controller="analytic", friction=None, knee_bend=0.0):
+          ft_noise_torque=None, dtype=jnp.float64, controller="analytic", friction=None, knee_bend=0.0,
+          com_amplitude=COM_AMPLITUDE_M):
     """Everything a double-support rollout needs: ``dict(robot, plant, params, cfg, qpos0,
     centres, polygons)``; ``robot`` is the controller's model (masses scaled by
     ``1 + mass_error``), the plant keeps the true one. F/T noise std: ``ft_noise`` (N) on the
     forces and ``ft_noise_torque`` (N m; default ``ft_noise``) on the torques of every sensor.
     ``controller``: ``"analytic"`` or ``"qp"``; ``friction``: the plant's geom friction and
     the QP controller's cone coefficient (``None``: the model's, 1.0). ``knee_bend``: start and
-    hold the posture of :func:`bent_knee_posture` (0: the home posture, straight legs)."""
+    hold the posture of :func:`bent_knee_posture` (0: the home posture, straight legs).
+    ``com_amplitude``: of the CoM sinusoid (m; the paper's 0.02 m for the iCub,
+    :func:`scaled_com_amplitude` for another robot)."""
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, default_params, make_plant
+    from wbc_jax.sim import LoopConfig, make_plant
+    from wbc_jax.control.controller import default_params
 
     robot = wbc_jax.load_robot(robot_name, scene="flat")
     if friction is not None:
@@ -193,7 +205,8 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     cfg = LoopConfig(duration=duration, controller=controller, settle=SETTLE_S)
     ftt = ft_noise if ft_noise_torque is None else ft_noise_torque
     params = default_params(robot, q_des, dtype=dtype, ft_noise=jnp.asarray([ft_noise] * 3 + [ftt] * 3, dtype),
-                            friction=jnp.asarray(1.0 if friction is None else friction, dtype))
+                            friction=jnp.asarray(1.0 if friction is None else friction, dtype),
+                            com_amplitude=jnp.asarray(com_amplitude, dtype))
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres, polygons=polys)
 
 
@@ -207,6 +220,14 @@ def check_arguments(args):
     metrics (the command line reports it as a usage error)."""
     check_duration(args.duration)
     qp_weights_from_args(args)
+    a = getattr(args, "com_amplitude", None)
+    if a is not None and a != "scaled":
+        try:
+            ok = np.isfinite(float(a)) and float(a) >= 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"--com-amplitude {a!r}: a finite amplitude >= 0 (m) or 'scaled'")
     bend = getattr(args, "knee_bend", 0.0)
     if bend:
         import wbc_jax
@@ -426,7 +447,7 @@ def evaluate(logs, cfg, polys, joint_names):
 
 
 def motor_actuation_from_args(args, e, out: Path):
-    """The :class:`~experiments.closed_loop.MotorActuation` of the command-line options; writes
+    """The :class:`~wbc_jax.actuation.MotorActuation` of the command-line options; writes
     the true and the controller's coefficients to ``out``. A bad parameter file (another robot,
     missing motors, unidentified coefficients, not a parameter file) stops the command here,
     before anything is compiled, with the file's error message (exit status 1)."""
@@ -439,11 +460,11 @@ def motor_actuation_from_args(args, e, out: Path):
 
 
 def _motor_actuation_from_args(args, e, out: Path):
-    from experiments.closed_loop import make_motor_actuation, true_motor_coefficients
-    from wbc_jax.actuation import icub_transmission, save_motor_parameters
+    from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
+    from wbc_jax.actuation import robot_transmission, save_motor_parameters
 
     robot, dtype = e["robot"], e["params"].q_des.dtype
-    tr = icub_transmission(robot, dtype=dtype)
+    tr = robot_transmission(robot, dtype=dtype)
     if args.true_motor_params:
         true, origin = args.true_motor_params, {"file": str(args.true_motor_params)}
     else:
@@ -463,10 +484,22 @@ def _motor_actuation_from_args(args, e, out: Path):
     return act
 
 
+def _com_amplitude(args) -> float:
+    """``--com-amplitude``: a number (m), or ``scaled`` (:func:`scaled_com_amplitude`)."""
+    a = getattr(args, "com_amplitude", None)
+    if a is None:
+        return COM_AMPLITUDE_M
+    if a == "scaled":
+        import wbc_jax
+
+        return scaled_com_amplitude(wbc_jax.load_robot(args.robot))
+    return float(a)
+
+
 def run(args):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
-    from experiments.closed_loop import compile_and_run, rollout
+    from wbc_jax.sim import compile_and_run, rollout
     from wbc_jax.dynamics import total_mass
     from wbc_jax.progress import LoopProgress
 
@@ -474,7 +507,7 @@ def run(args):
     dtype = jnp.float32 if args.float32 else jnp.float64
     e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
               ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction,
-              knee_bend=args.knee_bend)
+              knee_bend=args.knee_bend, com_amplitude=_com_amplitude(args))
     e, qp_weights = apply_qp_weights(e, args)
     robot, plant, params, cfg, qpos0, centres, polys = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0",
                                                                         "centres", "polygons"))
@@ -488,7 +521,7 @@ def run(args):
                      true_motor_params=str(args.true_motor_params) if args.true_motor_params else None,
                      torque_ks=args.torque_ks, delay_compensation=bool(args.delay_compensation))
     else:
-        from experiments.closed_loop import ideal_actuation as actuation
+        from wbc_jax.actuation import ideal_actuation as actuation
     batch = args.batch
     keys = jax.random.split(jax.random.PRNGKey(getattr(args, "seed", 0)), batch)
 
@@ -507,7 +540,7 @@ def run(args):
         evaluation_window_s=ev["evaluation_window_s"],
         batch=batch, compile_s=t_compile, run_s=t_run, sim_seconds_per_wall_second=batch * cfg.duration / t_run,
         tsid_ok_fraction=ev["tsid_ok_fraction"], mass_error=args.mass_error, ft_noise=args.ft_noise,
-        knee_bend=args.knee_bend,
+        knee_bend=args.knee_bend, com_amplitude_m=float(params.com_amplitude),
         controller_mass_kg=float(total_mass(robot)), device=jax.devices()[0].device_kind, jax=jax.__version__,
         dtype=str(jnp.dtype(dtype)),
     )
@@ -523,7 +556,8 @@ def run(args):
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     save_and_render(out, plant.mj_model, args)
     _plot(out / "double_support.png", t, logs, cop, polys)
-    print(json.dumps(metrics, indent=2))
+    if getattr(args, "print_metrics", True):  # the command line prints its own summary
+        print(json.dumps(metrics, indent=2))
     return metrics
 
 
@@ -542,15 +576,13 @@ def save_and_render(out: Path, mj_model, args):
 
 def _plot(path, t, logs, cop, polys):
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure  # no pyplot: the caller's backend is left alone
     except ImportError:
         print("matplotlib not installed: skipped the plot")
         return
     W = np.asarray(logs["foot_wrench_world"])
-    fig, ax = plt.subplots(1, 3, figsize=(16, 4.5))
+    fig = Figure(figsize=(16, 4.5))
+    ax = fig.subplots(1, 3)
     for k, name in enumerate(("left", "right")):
         ax[0].plot(t, W[:, k, 1], label=f"{name} foot f_y")
         ax[0].plot(t, W[:, k, 2], label=f"{name} foot f_z")
@@ -586,7 +618,9 @@ def add_actuation_arguments(ap):
                     help="the controller's motor-parameter file (JSON); default: nominal coefficients")
     ap.add_argument("--true-motor-seed", type=int, default=0,
                     help="seed of the plant's true coefficients (nominal x U[1-spread, 1+spread])")
-    ap.add_argument("--true-motor-spread", type=float, default=0.3)
+    ap.add_argument("--true-motor-spread", type=float, default=0.3,
+                    help="spread of the plant's true motor coefficients: nominal x independent U[1-spread, 1+spread] "
+                         "per coefficient (default 0.3; --actuation motor)")
     ap.add_argument("--true-motor-params", default=None, help="the plant's true coefficients from a file instead")
     ap.add_argument("--torque-ks", default="plant", help="eq. 4 sign smoothing k_s: 'plant' or a number (s/rad)")
     ap.add_argument("--delay-compensation", action="store_true",
@@ -623,6 +657,9 @@ def add_arguments(ap):
     ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N, and N m unless --ft-noise-torque)")
     ap.add_argument("--knee-bend", type=float, default=0.0,
                     help="start and hold a crouched posture: knees bent by this (rad), hips and ankles by half")
+    ap.add_argument("--com-amplitude", default=None,
+                    help="CoM sinusoid amplitude: m, or 'scaled' (the paper's 0.02 m times the robot's home CoM "
+                         "height over the iCub's); default 0.02")
     add_actuation_arguments(ap)
     add_render_arguments(ap)
 

@@ -87,7 +87,8 @@ def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_erro
     with its elbows already lowered by that much (the tests use it to shorten the approach).
     ``controller``, ``friction``: as in :func:`experiments.double_support.setup`."""
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, default_params, make_plant
+    from wbc_jax.sim import LoopConfig, make_plant
+    from wbc_jax.control.controller import default_params
 
     robot = wbc_jax.load_robot(robot_name, scene="table")
     if friction is not None:
@@ -118,7 +119,8 @@ def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_erro
 
 def simulate(e, key, actuation=None):
     """One rollout of a :func:`setup` dict (``actuation``: default the ideal one)."""
-    from experiments.closed_loop import ideal_actuation, rollout
+    from wbc_jax.actuation import ideal_actuation
+    from wbc_jax.sim import rollout
 
     return rollout(e["robot"], e["plant"], e["params"], e["cfg"], e["qpos0"], key,
                    actuation=ideal_actuation if actuation is None else actuation, sole_centres=e["centres"],
@@ -160,7 +162,7 @@ def arm_force_metrics(t, fsm, fn_arm, f_d):
 
 def run(args):
     jax.config.update("jax_enable_x64", True)
-    from experiments.closed_loop import compile_and_run
+    from wbc_jax.sim import compile_and_run
 
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
               ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque, controller=args.controller,
@@ -220,20 +222,19 @@ def run(args):
     np.savez_compressed(out / "logs.npz", **{k: v for k, v in logs.items()})
     save_and_render(out, e["plant"].mj_model, args)
     _plot(out / "four_contacts.png", t, fn_arm, args.arm_force, cop, polys, fsm)
-    print(json.dumps(metrics, indent=2))
+    if getattr(args, "print_metrics", True):  # the command line prints its own summary
+        print(json.dumps(metrics, indent=2))
     return metrics
 
 
 def _plot(path, t, fn_arm, fd, cop, polys, fsm):
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure  # no pyplot: the caller's backend is left alone
     except ImportError:
         print("matplotlib not installed: skipped the plot")
         return
-    fig, ax = plt.subplots(1, 3, figsize=(16, 4.5))
+    fig = Figure(figsize=(16, 4.5))
+    ax = fig.subplots(1, 3)
     ax[0].plot(t, fn_arm[:, 0], label="left arm f_n")
     ax[0].plot(t, fn_arm[:, 1], label="right arm f_n")
     ax[0].axhline(fd, ls="--", c="k", lw=0.8, label="f_d")

@@ -99,7 +99,8 @@ def run(robot_name="iCubGazeboV2_5", samples=4000, duration=1.0 + 3 / 0.15 + 0.5
     jax.config.update("jax_enable_x64", True)
     import wbc_jax
     from experiments import double_support as DS
-    from experiments.closed_loop import default_params, make_plant, rollout
+    from wbc_jax.control.controller import default_params
+    from wbc_jax.sim import make_plant, rollout
     from identification import excitation as X
     from identification import inertial as I
     from identification.benchmark import contact_estimation_errors, contact_estimation_on_trajectories

@@ -11,7 +11,7 @@ at every batch size (``vmap``):
 * ``plant_step_warp``: the same step with MJX's MuJoCo Warp implementation (float32, needs
   ``warp-lang``; recorded as an error where it is missing);
 * ``control_step``: one controller step of the double-support experiment
-  (``experiments.closed_loop.control``: model quantities, force distribution, prioritized
+  (``wbc_jax.control.control``: model quantities, force distribution, prioritized
   TSID);
 * ``svd_<rows>x<cols>_<algorithm>``: one thin SVD of the sizes the controller decomposes
   (TSID levels, force distribution) with each algorithm of ``jax.lax.linalg.SvdAlgorithm``
@@ -96,9 +96,10 @@ def run(args):
     from mujoco import mjx
 
     import wbc_jax
-    from experiments.closed_loop import LoopConfig, control, default_params, make_plant, plant_data, plant_for_worlds
-    from experiments.closed_loop import warp_unavailable
-    from experiments.double_support import sole_polygons
+    from wbc_jax.sim import LoopConfig, make_plant, plant_data, plant_for_worlds
+    from wbc_jax.control.controller import control, default_params
+    from wbc_jax.sim import warp_unavailable
+    from wbc_jax.control import sole_polygons
     from wbc_jax import RobotState
     from wbc_jax.control import tsid as TSID
     from wbc_jax.control.tsid import pinv

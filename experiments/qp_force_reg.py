@@ -55,7 +55,7 @@ def run_case(case, values, duration, dtype, weight="force_reg"):
     """``(metrics per value, tau (len(values), T, n))`` of one case."""
     import jax.numpy as jnp
 
-    from experiments.closed_loop import compile_and_run, rollout
+    from wbc_jax.sim import compile_and_run, rollout
     from experiments.double_support import contact_quality, run_metrics, setup
     from wbc_jax.control import qp_tsid as QT
 

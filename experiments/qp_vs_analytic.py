@@ -42,7 +42,7 @@ from wbc_jax._jsonfile import write_report
 def run_one(controller, args):
     import jax.numpy as jnp
 
-    from experiments.closed_loop import compile_and_run, rollout
+    from wbc_jax.sim import compile_and_run, rollout
     from experiments.double_support import contact_quality, evaluate, setup, with_qp_iters
 
     e = setup(args.robot, duration=args.duration, controller=controller, friction=args.friction)

@@ -235,7 +235,7 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
         if d["experiment"] != "double_support":
             raise E.DesignError(f"knee_bend is for double_support; {d['experiment']} starts from its own posture")
         d["knee_bend"] = float(bend)
-    from experiments.closed_loop import PLANT_IMPLS
+    from wbc_jax.sim import PLANT_IMPLS
 
     impl = design.get("plant_impl", "jax")
     if impl not in PLANT_IMPLS:
@@ -637,7 +637,7 @@ class Runner:
 
         from experiments.sweep_loop import rollout_metrics
 
-        from experiments.closed_loop import plant_for_worlds
+        from wbc_jax.sim import plant_for_worlds
 
         base = _base(self.d)
         # a warp plant's contact pool is shared by the worlds of one vmapped call
@@ -672,7 +672,7 @@ class Runner:
                                    out_specs=PS("batch"), check_vma=False), in_shardings=(sh, sh), out_shardings=sh)
         args = ({k: jax.ShapeDtypeStruct((n,), dt, sharding=sh) for k in PARAMETERS},
                 jax.ShapeDtypeStruct((n,), np.int32, sharding=sh))
-        from experiments.closed_loop import FAST_COMPILE_OPTIONS
+        from wbc_jax.sim import FAST_COMPILE_OPTIONS
 
         t0 = time.perf_counter()
         opts = FAST_COMPILE_OPTIONS if self.fast_compile and self.platform == "cpu" else None
@@ -766,7 +766,7 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     if d.get("knee_bend"):
         check_knee_bend(d)
     if d.get("plant_impl", "jax") == "warp":
-        from experiments.closed_loop import warp_unavailable
+        from wbc_jax.sim import warp_unavailable
 
         if warp_unavailable():
             raise _errors().DesignError(f"plant_impl 'warp': {warp_unavailable()}")
@@ -1014,17 +1014,15 @@ def plot_maps(out, cols, varied):
     """``success_map.png`` and ``com_error_map.png``: one panel per pair of varied parameters,
     the other parameters averaged over."""
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure  # no pyplot: the caller's backend is left alone
     except ImportError:
         return {}
     pairs = [(a, b) for i, a in enumerate(varied) for b in varied[i + 1:]][:3] or [(varied[0], varied[0])]
     written = {}
     for name, key, label, cmap in (("success_map", "success", "success rate", "RdYlGn"),
                                    ("com_error_map", "com_rms_error_m", "CoM RMS error (mm)", "viridis")):
-        fig, axes = plt.subplots(1, len(pairs), figsize=(5.2 * len(pairs), 4.3), squeeze=False)
+        fig = Figure(figsize=(5.2 * len(pairs), 4.3))
+        axes = fig.subplots(1, len(pairs), squeeze=False)
         for ax, (a, b) in zip(axes[0], pairs):
             ia, va = _binned(cols[a])
             ib, vb = _binned(cols[b])
@@ -1045,13 +1043,12 @@ def plot_maps(out, cols, varied):
         fig.tight_layout()
         path = Path(out) / f"{name}.png"
         fig.savefig(path, dpi=100)
-        plt.close(fig)
         written[name] = str(path)
     return written
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv=None, prog=None):
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     ap.add_argument("--design", default="default", help="'default' or a design JSON file")
     ap.add_argument("--size", type=int, default=None, help="number of rollouts (default: the design's)")
     ap.add_argument("--out", required=True, help="results folder (resumed if it holds this sweep)")
@@ -1063,7 +1060,7 @@ def main(argv=None):
     ap.add_argument("--memory-limit", type=float, default=None, help="bytes per device (default: the device's)")
     ap.add_argument("--devices", type=int, default=None, help="use the first K local devices (default: all)")
     ap.add_argument("--fast-compile", action="store_true", help="CPU: XLA backend optimization level 0")
-    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--no-plots", action="store_true", help="write no summary plots (summary.json and the chunks only)")
     ap.add_argument("--baseline-rollouts", type=int, default=0,
                     help="also run the MuJoCo-C Python-loop baseline for this many rollouts (CPU)")
     ap.add_argument("--cpu-rollouts", type=int, default=0, help="also time this many rollouts on the CPU devices")

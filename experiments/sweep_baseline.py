@@ -7,8 +7,8 @@ For the first ``R`` rollouts of a sweep design (:mod:`experiments.sweep`), one a
 other on the CPU: a ``mujoco.MjData`` of the plant (the rollout's friction, push as
 ``xfrc_applied`` on the base), stepped by ``mujoco.mj_step`` at ``sim_dt``; every control
 period the *same* controller as the batched loop (the whole-body controller
-:func:`experiments.closed_loop.control` and, with the motor actuation, the F/T estimator and
-eq. 4 of :class:`experiments.closed_loop.MotorActuation`, with the rollout's controller model,
+:func:`wbc_jax.control.control` and, with the motor actuation, the F/T estimator and
+eq. 4 of :class:`wbc_jax.actuation.MotorActuation`, with the rollout's controller model,
 gains and F/T noise and bias) is called from Python with the NumPy state: one function
 ``jax.jit``-ed once (on the CPU) and reused for every period and rollout. The plant side of
 the motor model (eq. 3 with the true coefficients) is a second jitted function called before
@@ -36,7 +36,8 @@ def run_baseline(d, table, n_rollouts, log=print):
     import jax.numpy as jnp
     import mujoco
 
-    from experiments import closed_loop as CL
+    from wbc_jax.control import control
+    from wbc_jax.sim import SKIN_THRESHOLD_N
     from experiments.sweep import _base
     from experiments.sweep_loop import PARAMETERS, apply_parameters
     from wbc_jax import RobotState
@@ -68,7 +69,7 @@ def run_baseline(d, table, n_rollouts, log=print):
             ft = ft_raw + params.ft_noise * jax.random.normal(sub, ft_raw.shape, dt) + c["ft_bias"]
             centres = jnp.asarray(base["centres"], dt)
             arm_pts = jnp.asarray(base["arm_points"] if base.get("arm_points") is not None else np.zeros((2, 3)), dt)
-            tau, fsm_state, q_hold, _ = CL.control(robot, centres, arm_pts, params, cfg, state, t, fsm_state,
+            tau, fsm_state, q_hold, _ = control(robot, centres, arm_pts, params, cfg, state, t, fsm_state,
                                                    c["com0"], skin, q_hold)
             tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)
             if act is None:
@@ -133,7 +134,7 @@ def run_baseline(d, table, n_rollouts, log=print):
                     for s_, gs in enumerate(arm_geoms):
                         if c.geom1 in gs or c.geom2 in gs:
                             mujoco.mj_contactForce(m, data, i, frc)
-                            on[s_] |= abs(frc[0]) > CL.SKIN_THRESHOLD_N
+                            on[s_] |= abs(frc[0]) > SKIN_THRESHOLD_N
                 return on
 
             h0, fell = None, False

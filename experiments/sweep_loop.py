@@ -4,7 +4,7 @@ The parameters of :data:`PARAMETERS` (all scalars, all traced, so a batch of rol
 ``vmap``) are applied to a *base* experiment (:func:`make_base`: the double-support or the
 four-contact experiment, its plant, the controller's model, the actuation layer) by
 :func:`apply_parameters`; :func:`rollout_metrics` runs
-:func:`experiments.closed_loop.rollout` with a :class:`MetricsReducer`, so the metrics of
+:func:`wbc_jax.sim.rollout` with a :class:`MetricsReducer`, so the metrics of
 :data:`METRICS` are running reductions in the scan carry: nothing per control step is kept
 (memory per rollout is that of one plant state, whatever the horizon).
 
@@ -12,7 +12,7 @@ Where each parameter acts:
 
 * controller gains (``com_omega``, ``com_damping_ratio``, ``angular_damping``, ``posture_kp``,
   ``posture_damping_ratio``) and the CoM reference (``com_amplitude``, ``com_frequency``):
-  :class:`experiments.closed_loop.ControllerParams`;
+  :class:`wbc_jax.control.ControllerParams`;
 * the controller's model (``mass_error``, ``com_shift_x/y/z``): the controller's ``Robot``
   gets other inertial parameters (:meth:`wbc_jax.Robot.with_inertial_parameters`, traced), the
   plant keeps the true ones;
@@ -137,7 +137,7 @@ class BaseSpec:
     solver_ls_iterations: int = 0  # its line-search iteration limit (0: the model's own)
     plant_contacts: str = "all"  # "feet": the plant collides only the soles with the ground
     knee_bend: float = 0.0  # rad: start and hold the crouched posture of double_support.bent_knee_posture
-    plant_impl: str = "jax"  # MJX implementation of the plant (closed_loop.PLANT_IMPLS)
+    plant_impl: str = "jax"  # MJX implementation of the plant (wbc_jax.sim.PLANT_IMPLS)
     stop_at_fall: bool = False  # a rollout stops simulating (plant parked, metrics frozen) once it has fallen
 
 
@@ -152,7 +152,7 @@ def _cast_tree(tree, dtype):
 
 def make_base(spec: BaseSpec) -> dict:
     """Host side: the base experiment of ``spec`` (robot, plant, params, cfg, ...), checked."""
-    from experiments.closed_loop import make_motor_actuation, true_motor_coefficients
+    from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
 
     dtype = jnp.dtype(spec.dtype)
     if spec.experiment == "double_support":
@@ -175,7 +175,7 @@ def make_base(spec: BaseSpec) -> dict:
         raise DesignError(f"unknown experiment {spec.experiment!r}; known: double_support, four_contacts")
     e["cfg"] = dataclasses.replace(e["cfg"], settle=spec.settle)
     if spec.plant_contacts == "feet":
-        from experiments.closed_loop import feet_only_contacts
+        from wbc_jax.sim import feet_only_contacts
 
         e["plant"] = feet_only_contacts(e["plant"])
     elif spec.plant_contacts != "all":
@@ -183,7 +183,7 @@ def make_base(spec: BaseSpec) -> dict:
 
         raise DesignError(f"plant_contacts {spec.plant_contacts!r}: 'all' or 'feet'")
     plant = e["plant"]
-    from experiments.closed_loop import PLANT_IMPLS
+    from wbc_jax.sim import PLANT_IMPLS
 
     if spec.plant_impl not in PLANT_IMPLS:
         from wbc_jax.errors import DesignError
@@ -194,7 +194,7 @@ def make_base(spec: BaseSpec) -> dict:
 
         raise DesignError(f"plant_impl 'warp' runs in float32 (MuJoCo Warp has no float64), not {dtype}")
     if spec.plant_impl != "jax":
-        from experiments.closed_loop import make_plant
+        from wbc_jax.sim import make_plant
 
         # MuJoCo Warp takes its solver limits from the MuJoCo model it is built from
         m = copy.deepcopy(plant.mj_model)
@@ -210,9 +210,9 @@ def make_base(spec: BaseSpec) -> dict:
     robot, m = e["robot"], plant.mj_model
     e["actuation"] = None
     if spec.actuation == "motor":
-        from wbc_jax.actuation import icub_transmission
+        from wbc_jax.actuation import robot_transmission
 
-        tr = icub_transmission(robot, dtype=dtype)
+        tr = robot_transmission(robot, dtype=dtype)
         true = true_motor_coefficients(tr, spec.true_motor_seed, spec.true_motor_spread, dtype)
         e["actuation"] = make_motor_actuation(robot, plant, e["cfg"], None, true, sole_centres=e["centres"],
                                               arm_points=e.get("arm_points"), qpos=e["qpos0"], dtype=dtype)
@@ -332,7 +332,7 @@ def foot_cop_margins(log, polygons):
 
 @dataclasses.dataclass(frozen=True)
 class MetricsReducer:
-    """Running reductions of the per-step logs of :func:`experiments.closed_loop.rollout` into
+    """Running reductions of the per-step logs of :func:`wbc_jax.sim.rollout` into
     the metrics of :data:`METRICS` (see ``rollout``'s ``reducer``)."""
 
     polygons: tuple  # two (k, 2) sole polygons
@@ -433,7 +433,7 @@ def rollout_inputs(base: dict, p: dict, key):
     reducer = MetricsReducer(tuple(base["polygons_j"]), base["cfg"], x["mu"], base["torque_limit"],
                              None if act is None else act.v_max, x["params"].arm_force, base["dtype"],
                              base.get("joint_range"), stops=base["spec"].stop_at_fall)
-    from experiments.closed_loop import ideal_actuation
+    from wbc_jax.actuation import ideal_actuation
 
     kwargs = dict(actuation=act if act is not None else ideal_actuation, sole_centres=base["centres"],
                   arm_points=base.get("arm_points"), disturbance=x["disturbance"], ft_bias=x["ft_bias"])
@@ -443,7 +443,7 @@ def rollout_inputs(base: dict, p: dict, key):
 
 def rollout_metrics(base: dict, p: dict, key):
     """Traced: the metrics (dict of scalars, :data:`METRICS`) of one rollout."""
-    from experiments.closed_loop import rollout
+    from wbc_jax.sim import rollout
 
     args, kwargs, reducer = rollout_inputs(base, p, key)
     return rollout(*args, **kwargs, reducer=reducer)
@@ -451,7 +451,7 @@ def rollout_metrics(base: dict, p: dict, key):
 
 def rollout_logs(base: dict, p: dict, key):
     """Traced: the full per-step logs of the same rollout (tests, plots)."""
-    from experiments.closed_loop import rollout
+    from wbc_jax.sim import rollout
 
     args, kwargs, _ = rollout_inputs(base, p, key)
     return rollout(*args, **kwargs)

@@ -5,7 +5,7 @@
 
 The gains ``theta = log([com_omega, com_damping_ratio, angular_damping, posture_kp,
 posture_damping_ratio])`` (log-parametrized: positive, scale-free steps) start from the
-paper-style hand gains of :func:`experiments.closed_loop.default_params` (8 rad/s, 1, 10 1/s,
+paper-style hand gains of :func:`wbc_jax.control.default_params` (8 rad/s, 1, 10 1/s,
 30 1/s^2, 1). The loss of one rollout of the double-support experiment (ideal actuation) is
 
     L = mean_t |c(t) - c_d(t)|^2 / (1 cm)^2  +  w * mean_t sum_feet softplus((m_0 - margin) / s)
@@ -97,7 +97,7 @@ def model_rows(n, seed, dtype):
 
 def make_loss(base, cop_weight=0.1):
     """``loss(theta, rows, keys) -> (mean loss, per-model losses)`` (traced; rows batched)."""
-    from experiments.closed_loop import rollout
+    from wbc_jax.sim import rollout
     from experiments.sweep_loop import rollout_inputs
 
     w = cop_weight

@@ -66,7 +66,7 @@ import numpy as np
 import optax
 
 from wbc_jax.actuation import (COEFFICIENT_NAMES, VOLTAGE_UNIT, MotorCoefficients, Transmission,
-                               icub_transmission, motor_regressor, motor_torque, motor_voltage,
+                               robot_transmission, motor_regressor, motor_torque, motor_voltage,
                                save_motor_parameters)
 from wbc_jax.errors import WbcError
 
@@ -620,7 +620,7 @@ def fit_error_study(transmission: Transmission, *, duration=60.0, dt=0.01, veloc
     """
     from wbc_jax.actuation import nominal_coefficients, perturbed_coefficients
 
-    nominal = nominal_coefficients(transmission.motor_names)
+    nominal = nominal_coefficients(transmission)
     true = perturbed_coefficients(nominal, jax.random.PRNGKey(seed), spread)
     x = np.asarray(true.to_array())
     stall = 1.0 / np.asarray(nominal.kt)
@@ -646,11 +646,12 @@ def fit_error_study(transmission: Transmission, *, duration=60.0, dt=0.01, veloc
 # --- parameter files and the command line ---------------------------------------------------------
 
 def transmission_for_robot(robot, dtype=jnp.float64, r=None, R=None) -> Transmission:
-    """The robot's transmission: the iCub torso differential for robots that have the three
-    torso joints (with pulley radii ``r``, ``R``, defaults of :mod:`wbc_jax.actuation.coupling`),
-    identity otherwise."""
+    """The robot's transmission (:func:`wbc_jax.actuation.robot_transmission`: the coupled
+    groups of its description, identity elsewhere), with the pulley radii ``r``, ``R`` of its
+    differentials replaced where given."""
     kw = {k: v for k, v in (("r", r), ("R", R)) if v is not None}
-    return icub_transmission(robot, dtype=dtype, **kw)
+    overrides = {name: kw for name, *_ in robot.couplings} if kw else None
+    return robot_transmission(robot, dtype=dtype, overrides=overrides)
 
 
 def write_parameters(path, fit: MotorFit, robot_name: str, transmission: Transmission | None = None,

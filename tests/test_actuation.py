@@ -1,6 +1,7 @@
 """Motor model (eq. 3), torque controller (eq. 4), coupled torso (eq. 5-6), actuation layer, parameter files."""
 
 import json
+import typing
 
 import jax
 import jax.numpy as jnp
@@ -23,12 +24,15 @@ def random_coeffs(rng, m, dtype=jnp.float64):
 
 @pytest.fixture(scope="module")
 def tr(icub):
-    return A.icub_transmission(icub)
+    return A.robot_transmission(icub)
 
 
 # --- eq. 5-6 ------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("r,R", [(A.ICUB_PULLEY_r, A.ICUB_PULLEY_R), (0.01, 0.05), (0.03, 0.02)])
+ICUB_PULLEYS = (0.022, 0.04)  # r, R of models/icub.toml's torso coupling
+
+
+@pytest.mark.parametrize("r,R", [ICUB_PULLEYS, (0.01, 0.05), (0.03, 0.02)])
 def test_torso_inverse_transpose_is_eq6(r, R):
     T = np.asarray(A.torso_coupling(r, R))
     eq5 = np.array([[r / R, r / (2 * R), r / (2 * R)], [0, 0.5, 0.5], [0, -0.5, 0.5]])
@@ -39,16 +43,20 @@ def test_torso_inverse_transpose_is_eq6(r, R):
 
 def test_robot_transmission_places_eq6_by_name(icub, tr):
     """In the robot's joint order the torso block is eq. 6 permuted; motors take the slots of eq. 5's joints."""
-    assert set(A.ICUB_TORSO_JOINTS) <= set(icub.joint_names)
-    for j, mname in zip(A.ICUB_TORSO_JOINTS, A.ICUB_TORSO_MOTORS):
+    (name, mechanism, joints, motors, params), = icub.couplings
+    assert (name, mechanism, joints, motors) == ("torso", "differential3", ("torso_yaw", "torso_roll", "torso_pitch"),
+                                                 ("0B4M0", "0B3M0", "0B3M1"))
+    assert set(joints) <= set(icub.joint_names)
+    for j, mname in zip(joints, motors):
         assert tr.motor_names[icub.joint_index(j)] == mname
-    r, R = A.ICUB_PULLEY_r, A.ICUB_PULLEY_R
+    r, R = params["r"], params["R"]
+    assert (r, R) == ICUB_PULLEYS
     eq6 = np.array([[R / r, 0, 0], [-1, 1, 1], [0, -1, 1]])
     Tmt = np.asarray(tr.T_inv).T  # tau_q = Tmt @ tau_theta
-    for a, j in enumerate(A.ICUB_TORSO_JOINTS):
-        for b, mname in enumerate(A.ICUB_TORSO_MOTORS):
+    for a, j in enumerate(joints):
+        for b, mname in enumerate(motors):
             assert Tmt[icub.joint_index(j), tr.motor_index(mname)] == pytest.approx(eq6[a, b], abs=1e-13)
-    others = [i for i, j in enumerate(icub.joint_names) if j not in A.ICUB_TORSO_JOINTS]
+    others = [i for i, j in enumerate(icub.joint_names) if j not in joints]
     np.testing.assert_array_equal(np.asarray(tr.T)[np.ix_(others, others)], np.eye(len(others)))
     assert [tr.motor_names[i] for i in others] == [icub.joint_names[i] for i in others]
     # eq. 6 read as torques: a yaw motor torque tau_0 gives tau_yaw = (R/r) tau_0 and tau_roll = -tau_0
@@ -86,7 +94,7 @@ def test_torso_coupling_gradient_closed_form():
 
 def test_transmission_errors(icub, tr):
     with pytest.raises(A.CouplingError, match="torso_yaw"):
-        A.icub_transmission([j for j in icub.joint_names if j != "torso_yaw"])
+        A.robot_transmission([j for j in icub.joint_names if j != "torso_yaw"], couplings=icub.couplings)
     with pytest.raises(A.CouplingError, match=r"log or select all of"):
         tr.restrict(["torso_pitch", "torso_roll", "r_knee"])
     with pytest.raises(UnknownNameError, match="no_such_joint"):
@@ -97,7 +105,7 @@ def test_transmission_errors(icub, tr):
         tr.motor_index("torso_yaw")
     sub = tr.restrict(["r_knee", "torso_yaw", "torso_roll", "torso_pitch"])
     assert sub.motor_names == ("r_knee", "0B4M0", "0B3M0", "0B3M1")
-    np.testing.assert_allclose(np.asarray(sub.T)[1:, 1:], np.asarray(A.torso_coupling()), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(sub.T)[1:, 1:], np.asarray(A.torso_coupling(*ICUB_PULLEYS)), atol=1e-15)
 
 
 # --- eq. 3 --------------------------------------------------------------------------------------
@@ -167,14 +175,14 @@ def test_gradients_wrt_coefficients_match_finite_differences(k_s):
 
 
 def test_nominal_coefficients(tr):
-    c = A.nominal_coefficients(tr.motor_names)
+    c = A.nominal_coefficients(tr)
     x = np.asarray(c.to_array())
     assert x.shape == (tr.n, 5) and np.all(x > 0)
     stall = 1 / x[:, 0]
     knee, wrist = tr.motor_index("r_knee"), tr.motor_index("r_wrist_pitch")
     assert stall[knee] > stall[wrist]
     with pytest.raises(UnknownNameError, match="gripper"):
-        A.nominal_coefficients(["gripper"])
+        A.nominal_coefficients(["gripper"], table=tr.nominal_table)
     true = A.perturbed_coefficients(c, jax.random.PRNGKey(0), 0.3)
     ratio = np.asarray(true.to_array()) / x
     assert np.all((ratio >= 0.7) & (ratio <= 1.3)) and np.any(np.abs(ratio - 1) > 0.1)
@@ -277,13 +285,36 @@ def test_pi_removes_model_error_in_closed_loop():
     np.testing.assert_allclose(taus[-1], tau_d, rtol=0, atol=1e-9)
 
 
+class _Layer(typing.NamedTuple):
+    """The transmission, the torque-control gains and the control period, with the actuation
+    functions' arguments filled in (a pytree: it passes through jit)."""
+
+    transmission: object
+    gains: object
+    dt: object
+
+    @staticmethod
+    def create(tr, dt=0.01, gains=None, dtype=jnp.float64):
+        gains = gains if gains is not None else A.TorqueControlGains.create(tr.n, dtype=dtype)
+        return _Layer(tr.astype(dtype), gains.astype(dtype), jnp.asarray(dt, dtype))
+
+    def init_state(self):
+        return A.init_torque_control_state(self.transmission.n, self.transmission.T.dtype)
+
+    def command(self, coeffs, state, tau_d, tau_hat, qdot):
+        return A.actuation_command(self.transmission, coeffs, self.gains, state, tau_d, tau_hat, qdot, self.dt)
+
+    def plant(self, true_coeffs, voltage, qdot, k_s=None):
+        return A.plant_joint_torque(self.transmission, true_coeffs, voltage, qdot, k_s, self.gains.v_max)
+
+
 def test_layer_closed_loop_through_the_coupling(tr):
     """Joint-level loop, torque estimate one period old, plant with the true (asymmetric) coefficients and
     the exact sign, controller with coefficients 30 % off: the PI on the motor side brings every joint
     torque, the coupled torso included, to tau_d; without PI the offset is the closed form of the model
     error mapped through T^-T."""
     rng = np.random.default_rng(12)
-    true = A.perturbed_coefficients(A.nominal_coefficients(tr.motor_names), jax.random.PRNGKey(2))
+    true = A.perturbed_coefficients(A.nominal_coefficients(tr), jax.random.PRNGKey(2))
     model = true.scaled(1.3)
     tau_d = jnp.asarray(rng.uniform(-0.2, 0.2, tr.n) / np.asarray(true.kt))  # within 20 % of the stall torques
     qdot = jnp.asarray(rng.choice([-1.0, 1.0], tr.n) * rng.uniform(0.1, 0.5, tr.n))
@@ -298,14 +329,14 @@ def test_layer_closed_loop_through_the_coupling(tr):
         (_, _), taus = jax.lax.scan(step, (layer.init_state(), jnp.zeros(tr.n)), None, length=n_steps)
         return taus
 
-    ff = A.ActuationLayer.create(tr, gains=A.TorqueControlGains.create(tr.n, kp=0.0, ki=0.0, k_s=1e4))
+    ff = _Layer.create(tr, gains=A.TorqueControlGains.create(tr.n, kp=0.0, ki=0.0, k_s=1e4))
     taus = jax.jit(run, static_argnums=1)(ff, 3)
     thd = tr.motor_velocity(qdot)
     tau_m = (model.kt * tr.motor_torque(tau_d) + A.friction_voltage(model, thd, 1e4) - A.friction_voltage(true, thd))
     expected = tr.joint_torque(tau_m / true.kt)
     np.testing.assert_allclose(taus[-1], expected, rtol=1e-9, atol=1e-9)
     assert np.max(np.abs(np.asarray(expected - tau_d))) > 1.0
-    pi = A.ActuationLayer.create(tr)
+    pi = _Layer.create(tr)
     taus = jax.jit(run, static_argnums=1)(pi, 600)
     np.testing.assert_allclose(taus[-1], tau_d, rtol=0, atol=1e-9)
 
@@ -358,8 +389,8 @@ def test_controller_gradient_matches_finite_differences():
 
 def test_layer_plant_side(icub, tr):
     rng = np.random.default_rng(9)
-    true = A.perturbed_coefficients(A.nominal_coefficients(tr.motor_names), jax.random.PRNGKey(1))
-    layer = A.ActuationLayer.create(tr, dt=0.01)
+    true = A.perturbed_coefficients(A.nominal_coefficients(tr), jax.random.PRNGKey(1))
+    layer = _Layer.create(tr, dt=0.01)
     V = rng.uniform(-0.3, 0.3, tr.n)
     qvel = np.concatenate([rng.normal(size=6), rng.normal(size=tr.n) * 0.3])
     m = icub.mjx_model
@@ -375,7 +406,7 @@ def test_layer_plant_side(icub, tr):
     big = layer.plant(true, 10 * np.ones(tr.n), np.zeros(tr.n))
     np.testing.assert_allclose(big, layer.plant(true, np.ones(tr.n), np.zeros(tr.n)), rtol=1e-14)
     # float32 end to end
-    l32 = A.ActuationLayer.create(tr, dt=0.01, dtype=jnp.float32)
+    l32 = _Layer.create(tr, dt=0.01, dtype=jnp.float32)
     t32 = l32.plant(true.astype(jnp.float32), V.astype(np.float32), qvel[6:].astype(np.float32))
     assert t32.dtype == jnp.float32
     np.testing.assert_allclose(t32, layer.plant(true, V, qvel[6:]), rtol=1e-4, atol=1e-4)
@@ -385,7 +416,7 @@ def test_layer_plant_side(icub, tr):
 
 
 def test_stable_plant_k_s_meets_its_bound(icub, tr):
-    c = A.nominal_coefficients(tr.motor_names)
+    c = A.nominal_coefficients(tr)
     dt, alpha = 0.001, 0.5
     ks = A.stable_plant_k_s(icub.mj_model, tr, c, dt, alpha=alpha, k_s_max=1e9, k_s_min=0.0)
     m = icub.mj_model
@@ -420,11 +451,11 @@ def test_parameter_file_round_trip_and_errors(tmp_path, tr):
     doc = json.loads(p.read_text())
     assert doc["robot"] == "iCubGazeboV2_5" and doc["format_version"] == A.FORMAT_VERSION
     assert doc["motors"]["l_knee"]["kvn"] is None and doc["motors"]["l_knee"]["unidentified"]["kcn"]
-    assert doc["transmission"]["torso"]["motors"] == list(A.ICUB_TORSO_MOTORS)
+    assert doc["transmission"]["torso"]["motors"] == ["0B4M0", "0B3M0", "0B3M1"]
     # unidentified, no fallback: the stored reason, not an invented value
     with pytest.raises(A.UnidentifiedCoefficientError, match="l_knee.*kvn.*never moves negative"):
         A.load_motor_parameters(p, "iCubGazeboV2_5", tr)
-    fb = A.nominal_coefficients(tr.motor_names)
+    fb = A.nominal_coefficients(tr)
     got, report = A.load_motor_parameters(p, "iCubGazeboV2_5", tr, fallback=fb, return_report=True)
     assert report == {"l_knee": ["kvn", "kcn"]}
     expected = np.where(np.isnan(x), np.asarray(fb.to_array()), x)

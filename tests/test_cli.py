@@ -27,6 +27,8 @@ from tests.conftest import call_main, run_notebook
 
 from wbc_jax_cli import main as cli
 
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(tempfile.mkdtemp(prefix="wbc_jax_cli_"))  # the examples' results/ (shared with the notebooks)
 TINY = {
@@ -160,6 +162,69 @@ def test_help_of_every_subcommand_names_a_parsable_command():
             assert callable(args.func)
     code, out, _ = call("--help")
     assert code == 0 and all(f" {p[0]} " in out or f"{p[0]}" in out for p in SUBCOMMANDS)
+
+
+def test_sweep_help_usage_names_the_subcommand():
+    """``wbc-jax sweep --help`` (experiments.sweep's own parser) names itself ``wbc-jax sweep``."""
+    code, out, err = call("sweep", "--help")
+    assert code == 0, err
+    assert out.startswith("usage: wbc-jax sweep"), out[:200]
+    assert out.index("--design") < out.index("example:") < out.index("exit codes:")
+
+
+def _parsers(parser, path=()):
+    """``(path, parser)`` of ``parser`` and of every sub-parser below it."""
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, path + (name,))
+
+
+def test_parser_every_option_has_a_help_text():
+    import argparse
+
+    missing = [(" ".join(path), a.option_strings or a.dest) for path, p in _parsers(cli.build_parser())
+               for a in p._actions if not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))
+               and not (a.help or "").strip()]
+    assert not missing, missing
+
+
+def test_parser_float64_only_jobs_offer_only_float64():
+    """The jobs whose experiment forces x64 take ``--precision float64`` only; the others both."""
+    only64 = {("run", "four-contacts"), ("run", "counterexample"), ("run", "actuation-study"),
+              ("run", "estimation-noise"), ("bench", "identification")}
+    for path, p in _parsers(cli.build_parser()):
+        for a in p._actions:
+            if "--precision" in a.option_strings:
+                want = ("float64",) if path in only64 else ("float32", "float64")
+                assert tuple(a.choices) == want, path
+    code, _, err = call("run", "counterexample", "--precision", "float32")
+    assert code == cli.EXIT_USAGE and "invalid choice: 'float32'" in err
+
+
+def test_run_summary_usage_instead_of_the_metrics_json(capsys):
+    """The closed-loop jobs print a few headline metrics, not the experiment's JSON dump."""
+    import types
+
+    from wbc_jax_cli import run as R
+
+    lines = R.summary_lines({"com_rms_error_m": [1e-4, 2e-3, 3e-5], "min_cop_margin_m": 0.0123, "fell": False,
+                             "tsid_ok_fraction": 1.0, "torque_estimation_rms_Nm": None, "duration_s": 1.05,
+                             "batch": 1, "sim_seconds_per_wall_second": 0.5, "compile_s": 12.0, "other": 1})
+    assert [ln.split("  ")[0] for ln in lines] == ["CoM error RMS", "min CoP margin", "fell", "TSID ok",
+                                                   "simulated"]
+    assert "y 2 mm" in lines[0] and "12.3 mm" in lines[1] and lines[2].endswith("no")
+    four = R.summary_lines({"fsm_states_visited": [1, 2, 5], "arm_force_rel_error": None})
+    assert four[0].endswith("S1 -> S2 -> S5") and "not measured" in four[1]
+    mod = types.ModuleType("fake_experiment")
+    exec("import json\ndef run():\n    print('wrote x')\n    print(json.dumps({'a': 1}, indent=2))\n"
+         "    print('{not json')\n    return 1\n", mod.__dict__)
+    with R._metrics_json_not_printed(mod):
+        assert mod.run() == 1
+    assert capsys.readouterr().out == "wrote x\n{not json\n" and "print" not in vars(mod)
 
 
 def test_models_list_inspect_build(tmp_path):

@@ -16,6 +16,8 @@ import wbc_jax
 from wbc_jax.control import ControlError, MomentumGains, check_task_set
 from wbc_jax.errors import ShapeError
 
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
+
 
 @pytest.fixture(scope="module")
 def robot():
@@ -36,8 +38,8 @@ def test_rollout_traces_forward_and_controller_once(monkeypatch):
     carried log); the first logged period is the one starting at t = 0."""
     from mujoco.mjx._src import forward as mjx_forward
 
-    from experiments import closed_loop as CL
     from experiments.double_support import setup
+    from wbc_jax.sim import loop as CL
 
     calls = {"forward": 0, "control": 0}
 
@@ -159,8 +161,8 @@ def test_qp_joint_limit_bounds_come_from_the_model_ranges_shrunk_by_the_margin(r
     loop has the ``2 n`` extra rows."""
     import jax.numpy as jnp
 
-    from experiments.closed_loop import (JOINT_LIMIT_MARGIN, LoopConfig, _joint_acc_bounds, initial_hold,
-                                         joint_ranges)
+    from wbc_jax.control.controller import JOINT_LIMIT_MARGIN, _joint_acc_bounds, initial_hold, joint_ranges
+    from wbc_jax.sim import LoopConfig
 
     m, names = robot.mj_model, list(robot.joint_names)
     r = np.array([m.jnt_range[m.joint(k).id] for k in names])

@@ -22,10 +22,12 @@ import numpy as np
 import pytest
 
 import wbc_jax
-from experiments.closed_loop import (FAST_COMPILE_OPTIONS, LoopConfig, make_motor_actuation, rollout,
-                                     true_motor_coefficients)
+from wbc_jax.sim import FAST_COMPILE_OPTIONS, LoopConfig, rollout
+from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
 from experiments.double_support import setup as ds_setup
 from wbc_jax import actuation as A
+
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
 DURATION = 0.3
 
@@ -35,7 +37,7 @@ def simulate_rows(duration=DURATION):
     e = ds_setup(duration=duration)
     cfg = LoopConfig(duration=duration, settle=0.0)
     robot = e["robot"]
-    tr = A.icub_transmission(robot)
+    tr = A.robot_transmission(robot)
     true = true_motor_coefficients(tr, seed=0, spread=0.3)
     act = make_motor_actuation(robot, e["plant"], cfg, true, true, sole_centres=e["centres"], qpos=e["qpos0"])
     nan = jnp.asarray(jnp.nan)

@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 from urllib.parse import unquote
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 MAX_README_LINES = 250
@@ -199,3 +201,19 @@ def test_the_link_checker_finds_broken_links_and_anchors(tmp_path, monkeypatch):
     p = tmp_path / "t.md"
     p.write_text(text)
     assert [t for _, t in T.links(p)] == ["one.md", "img.png", "ref.md"]
+
+
+@pytest.mark.slow
+def test_readme_example_runs():
+    """The README's Python example runs as written (from the project root), and its batched
+    controller step gives finite torques for the 8 robots."""
+    import subprocess
+
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(encoding="utf-8"), re.S)
+    assert len(blocks) == 1, f"expected one Python example in the README, found {len(blocks)}"
+    check = ("\nimport numpy as _np\nassert tau.shape == (8, robot.n_joints) and _np.all(_np.isfinite(tau))\n"
+             "assert M.shape == (robot.nv, robot.nv) and est.wrenches.shape == (2, 6)\nprint('README example ok')\n")
+    r = subprocess.run([sys.executable, "-c", blocks[0] + check], capture_output=True, text=True, cwd=ROOT,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "README example ok" in r.stdout

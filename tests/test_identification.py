@@ -21,6 +21,8 @@ from tests.conftest import random_state
 from wbc_jax import dynamics as D
 from wbc_jax import estimation as E
 
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
+
 I.limit_blas_threads(1)  # OpenBLAS's spinning threads slow the QR updates badly on shared cores
 
 ROBOT = "iCubGazeboV2_5"

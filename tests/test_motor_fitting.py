@@ -13,8 +13,10 @@ from wbc_jax import actuation as A
 
 from tests.conftest import call_main
 
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
+
 RIGHT_LEG = ("r_hip_pitch", "r_hip_roll", "r_hip_yaw", "r_knee", "r_ankle_pitch", "r_ankle_roll")
-TORSO = A.ICUB_TORSO_JOINTS
+TORSO = ("torso_yaw", "torso_roll", "torso_pitch")  # the coupled group of models/icub.toml
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -29,13 +31,13 @@ def _optimized():
 
 @pytest.fixture(scope="module")
 def tr(icub):
-    return A.icub_transmission(icub)
+    return A.robot_transmission(icub)
 
 
 @pytest.fixture(scope="module")
 def setup(tr):
     """True coefficients (30 % off nominal, asymmetric) and a noise-free excitation of every motor."""
-    nominal = A.nominal_coefficients(tr.motor_names)
+    nominal = A.nominal_coefficients(tr)
     true = A.perturbed_coefficients(nominal, jax.random.PRNGKey(0), 0.3)
     t, thd = IM.velocity_sweep(40.0, 0.01, tr.n)
     tau = IM.torque_excitation(t, 0.3 / np.asarray(nominal.kt), seed=1)
@@ -58,7 +60,7 @@ def test_noise_free_recovery_all_motors_both_solvers(tr, setup, given):
         np.testing.assert_array_equal(log.voltages, V)
     else:
         log = IM.validate_log(IM.simulate_log(tr, true, t, thd, tau))
-    assert set(A.ICUB_TORSO_MOTORS) <= set(log.motor_names)  # the torso is fitted on the motor side through T
+    assert {"0B4M0", "0B3M0", "0B3M1"} <= set(log.motor_names)  # the torso is fitted on the motor side through T
     assert set(TORSO) <= set(log.joint_names)
     for method in ("least_squares", "gradient"):
         fit = IM.fit_motor_log(log, tr, method=method)
@@ -97,7 +99,7 @@ def test_torque_noise_bias_is_predicted_and_removed(tr):
     tends to (A + s^2 e0 e0^T)^-1 A x (errors in the variables); the corrected fit removes it. Checked to
     5 standard errors on every coefficient of every motor of the right leg and the torso."""
     sub = tr.restrict(RIGHT_LEG + TORSO)
-    nominal = A.nominal_coefficients(sub.motor_names)
+    nominal = A.nominal_coefficients(sub)
     true = A.perturbed_coefficients(nominal, jax.random.PRNGKey(3), 0.3)
     stall = 1 / np.asarray(nominal.kt)
     t, thd = IM.velocity_sweep(200.0, 0.01, sub.n)
@@ -336,7 +338,7 @@ def test_cli_end_to_end(tmp_path, tr, setup, icub):
     # the controller loads it: unidentified entries need an explicit fallback
     with pytest.raises(A.UnidentifiedCoefficientError, match="r_knee"):
         A.load_motor_parameters(out, icub, sub)
-    got = A.load_motor_parameters(out, icub, sub, fallback=A.nominal_coefficients(sub.motor_names))
+    got = A.load_motor_parameters(out, icub, sub, fallback=A.nominal_coefficients(sub))
     assert float(got.kt[knee]) == pytest.approx(x[knee, 0], rel=1e-8)
     # bad input: exit status 2, the culprit named, the existing file untouched
     before = out.read_text()

@@ -303,8 +303,9 @@ def test_closed_loop_qp_carry_and_sole_rectangles(setup):
     inscribed-circle centres contain those centres and match the sole boxes."""
     import dataclasses
 
-    from experiments.closed_loop import LoopConfig, initial_hold, sole_rectangles
-    from experiments.double_support import sole_polygons
+    from wbc_jax.sim import LoopConfig
+    from wbc_jax.control.controller import initial_hold, sole_rectangles
+    from wbc_jax.control import sole_polygons
 
     robot = setup["robot"]
     q0 = jnp.zeros(robot.n_joints)

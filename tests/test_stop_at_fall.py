@@ -21,6 +21,8 @@ from wbc_jax.errors import DesignError
 from experiments import sweep as S
 from experiments.sweep_loop import METRICS, PARAMETERS, rollout_inputs, rollout_logs, rollout_metrics
 
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
+
 PUSHES = (16.0, 0.0)  # N s sideways on the base at 0.02 s: the first rollout falls (near 0.45 s), the second stands
 DURATION = 0.6
 
@@ -35,7 +37,7 @@ def _design(stop):
 
 @pytest.fixture(scope="module")
 def runs():
-    from experiments.closed_loop import FAST_COMPILE_OPTIONS
+    from wbc_jax.sim import FAST_COMPILE_OPTIONS
 
     d_stop, d_full = _design(True), _design(False)
     table = S.expand_design(d_stop)
@@ -87,7 +89,7 @@ def test_design_key_is_checked_and_absent_when_false():
 def test_parked_state_has_no_contact_and_no_constraint(runs):
     """What a stopped rollout's plant steps start from: MuJoCo C finds no contact and no
     constraint row there (so the batched solver has nothing to iterate on for it)."""
-    from experiments.closed_loop import PARK_HEIGHT
+    from wbc_jax.sim import PARK_HEIGHT
 
     m = runs["base"]["plant"].mj_model
     d = mujoco.MjData(m)

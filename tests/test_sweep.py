@@ -27,6 +27,8 @@ from wbc_jax.errors import DesignError, ResultsFolderError, UnknownNameError
 from experiments import sweep as S
 from experiments.sweep_loop import METRICS, PARAMETERS
 
+pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
+
 ROOT = Path(__file__).resolve().parent.parent  # (the session's compilation cache: tests/conftest.py)
 
 SIZE, CHUNK = 16, 8  # two chunks, each 2 rollouts on each of the 4 devices
@@ -136,7 +138,7 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     from mujoco import mjx
 
     import wbc_jax
-    from experiments.closed_loop import feet_only_contacts, make_plant
+    from wbc_jax.sim import feet_only_contacts, make_plant
 
     path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_feet_contacts.json"
     feet, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
@@ -201,7 +203,7 @@ def test_bad_designs_are_refused(design, size, error, match, tmp_path):
 @pytest.fixture(scope="module")
 def logs_fn():
     """The full-log rollout of a parameter row of the reference design (jitted once)."""
-    from experiments.closed_loop import FAST_COMPILE_OPTIONS
+    from wbc_jax.sim import FAST_COMPILE_OPTIONS
     from experiments.sweep_loop import rollout_logs
 
     d = S.normalize_design(_design(), size=SIZE)
@@ -263,7 +265,7 @@ def _check_metrics_against_full_logs(ref, logs_fn, r):
 
 
 def _warp_or_skip():
-    from experiments.closed_loop import warp_unavailable
+    from wbc_jax.sim import warp_unavailable
 
     if warp_unavailable():
         pytest.skip(warp_unavailable())
@@ -486,7 +488,7 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
     non-finite plant state (``plant_diverged``). (The reducer compares
     counts because the quotient compared with 1.0 failed on the GPU, where 150 / 150 came out as
     0.99999994; the CPU divides exactly, so this test checks the rule, not that rounding.)"""
-    from experiments.closed_loop import LoopConfig
+    from wbc_jax.sim import LoopConfig
     from experiments.sweep_loop import MetricsReducer
 
     cfg = LoopConfig(duration=1.5, settle=0.1)
@@ -526,7 +528,7 @@ def test_reducer_windows_follow_the_experiments(arms):
     after settling (double support) or over the whole run (four contacts, as
     experiments.four_contacts); joint_limit_s counts the steps with any joint at a limit, over the
     whole run, and a joint at a limit makes the rollout fail."""
-    from experiments.closed_loop import LoopConfig
+    from wbc_jax.sim import LoopConfig
     from experiments.sweep_loop import MetricsReducer
 
     cfg = LoopConfig(duration=0.3, settle=0.1, arms=arms)

@@ -1,8 +1,6 @@
 """Gradient tuning (experiments.tune): the closed-loop gradient w.r.t. the log-gains against
 central finite differences of the same loss, on a short horizon."""
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,9 +10,10 @@ import pytest
 
 
 # Reverse mode through 5 control periods of the MJX iCub compiles for about 4 minutes on a 2-core
-# CPU, too long for the default suite: run it with WBC_JAX_SLOW_TESTS=1 (``python -m
-# experiments.tune`` prints the same check on every run).
-@pytest.mark.skipif(not os.environ.get("WBC_JAX_SLOW_TESTS"), reason="slow (set WBC_JAX_SLOW_TESTS=1)")
+# CPU, too long for the default suite: run it with ``pytest -m expensive tests/test_tune.py``
+# (``python -m experiments.tune`` prints the same check on every run).
+@pytest.mark.slow
+@pytest.mark.expensive
 def test_gradient_matches_central_differences():
     from experiments.tune import GAINS, HAND_GAINS, fd_check, make_loss, model_rows, tune_base
 

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from experiments.closed_loop import (contact_wrenches, make_plant, plant_data, plant_for_worlds, plant_overflow,
-                                     warp_unavailable)
+from wbc_jax.sim import contact_wrenches, make_plant, plant_data, plant_for_worlds, plant_overflow, warp_unavailable
 
-pytestmark = pytest.mark.skipif(warp_unavailable() is not None, reason=str(warp_unavailable()))
+pytestmark = [pytest.mark.skipif(warp_unavailable() is not None, reason=str(warp_unavailable())), pytest.mark.slow]
 
 N_STEPS = 40
 

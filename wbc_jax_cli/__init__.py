@@ -10,6 +10,10 @@ path here.
 import sys
 from pathlib import Path
 
+from wbc_jax._mjx_import import import_mjx
+
+import_mjx()  # the experiments import mujoco.mjx before wbc_jax (see wbc_jax._mjx_import)
+
 ROOT = Path(__file__).resolve().parents[1]
 if (ROOT / "experiments").is_dir() and str(ROOT) not in sys.path:
     sys.path.append(str(ROOT))

@@ -1,4 +1,4 @@
-"""Joint/motor transmission, with the iCub's coupled torso (Nori et al. 2015, eq. 5-6).
+"""Joint/motor transmission, with coupled groups such as the iCub's torso (Nori et al. 2015, eq. 5-6).
 
 For a group of joints driven through a differential, the joint velocities ``qdot`` and
 the motor velocities ``thetadot`` (output side of the gearboxes) are related by
@@ -6,10 +6,11 @@ the motor velocities ``thetadot`` (output side of the gearboxes) are related by
 tau_theta``, the torques by ``tau_q = T^-T tau_theta``, i.e. ``tau_theta = T^T tau_q`` and
 ``thetadot = T^-1 qdot`` (eq. 6 and the line after it). Eq. 3 and 4 hold on the motor side.
 
-**The iCub torso.** The paper's joint vector is ``q = (torso_yaw, torso_roll,
-torso_pitch)`` and its motor vector ``theta = (0B4M0, 0B3M0, 0B3M1)`` (the names of the
-motor boards/channels in the paper; they are the motor names used in logs and parameter
-files). With the pulley radii ``r``, ``R`` (defaults 0.022 m, 0.04 m)::
+**The three-motor differential of eq. 5** (the iCub torso). The paper's joint vector is
+``q = (torso_yaw, torso_roll, torso_pitch)`` and its motor vector ``theta = (0B4M0, 0B3M0,
+0B3M1)`` (the names of the motor boards/channels in the paper; they are the motor names used
+in logs and parameter files). With the pulley radii ``r``, ``R`` (the iCub's: 0.022 m,
+0.04 m)::
 
         | r/R  r/(2R)  r/(2R) |            | R/r   0   0 |
     T = |  0    0.5     0.5   |,   T^-T =  | -1    1   1 |            (eq. 5, eq. 6)
@@ -27,6 +28,9 @@ length n) to a motor vector of the same length: motor ``i`` sits in the slot of 
 ``i``. An uncoupled joint's motor carries the joint's name; in a coupled group, the
 group's k-th motor takes the slot of the group's k-th joint. For the iCub:
 ``torso_yaw -> 0B4M0``, ``torso_roll -> 0B3M0``, ``torso_pitch -> 0B3M1``.
+
+The groups of a robot, and their joint and motor names, come from its description
+(``[[couplings]]``, :attr:`wbc_jax.Robot.couplings`): :func:`robot_transmission`.
 """
 
 from __future__ import annotations
@@ -39,20 +43,15 @@ import numpy as np
 
 from wbc_jax.errors import ShapeError, UnknownNameError, WbcError
 
-__all__ = ["ICUB_TORSO_JOINTS", "ICUB_TORSO_MOTORS", "ICUB_PULLEY_r", "ICUB_PULLEY_R", "torso_coupling",
-           "CoupledGroup", "icub_torso_group", "Transmission", "icub_transmission", "CouplingError"]
-
-ICUB_TORSO_JOINTS = ("torso_yaw", "torso_roll", "torso_pitch")  # the order of q in eq. 5
-ICUB_TORSO_MOTORS = ("0B4M0", "0B3M0", "0B3M1")  # the order of theta in eq. 5
-ICUB_PULLEY_r = 0.022  # m, public whole-body-controllers configuration (iCubGenova04)
-ICUB_PULLEY_R = 0.04  # m
+__all__ = ["torso_coupling", "CoupledGroup", "differential_group", "Transmission", "robot_transmission",
+           "CouplingError", "MECHANISMS"]
 
 
 class CouplingError(WbcError, ValueError):
     """A coupled group is only partly present, or joint/motor names collide."""
 
 
-def torso_coupling(r=ICUB_PULLEY_r, R=ICUB_PULLEY_R, dtype=None):
+def torso_coupling(r, R, dtype=None):
     """``T`` (3, 3) of eq. 5, ``qdot = T thetadot`` with ``q = (yaw, roll, pitch)``,
     ``theta = (0B4M0, 0B3M0, 0B3M1)``; ``r``, ``R`` in m (traced: differentiable)."""
     if dtype is not None:  # float64 asked without x64: float32, what JAX gives, without its warning
@@ -89,10 +88,15 @@ class CoupledGroup:
                 **{k: float(v) for k, v in self.parameters}}
 
 
-def icub_torso_group(r=ICUB_PULLEY_r, R=ICUB_PULLEY_R) -> CoupledGroup:
-    """The iCub torso differential (eq. 5) as a :class:`CoupledGroup`."""
+#: Coupling mechanisms a description's ``[[couplings]]`` may name, with their parameters.
+MECHANISMS = {"differential3": ("r", "R")}  # eq. 5: three joints, three motors, pulleys r and R (m)
+
+
+def differential_group(name: str, joints, motors, r, R) -> CoupledGroup:
+    """The three-motor differential of eq. 5 as a :class:`CoupledGroup`: ``joints`` in the
+    order of ``q`` of eq. 5 (yaw, roll, pitch), ``motors`` in the order of ``theta``."""
     T = np.asarray(torso_coupling(float(r), float(R), jnp.float64))
-    return CoupledGroup("torso", ICUB_TORSO_JOINTS, ICUB_TORSO_MOTORS, tuple(map(tuple, T.tolist())),
+    return CoupledGroup(name, tuple(joints), tuple(motors), tuple(map(tuple, T.tolist())),
                         (("r", float(r)), ("R", float(R))))
 
 
@@ -109,11 +113,13 @@ class Transmission:
     joint_names: tuple
     motor_names: tuple
     groups: tuple = ()
+    nominal_table: tuple = ()  # the robot's nominal motor table (wbc_jax.actuation.nominal_coefficients)
 
     @staticmethod
-    def create(joint_names, groups=(), dtype=jnp.float64) -> "Transmission":
+    def create(joint_names, groups=(), dtype=jnp.float64, nominal_table=()) -> "Transmission":
         """A transmission over ``joint_names`` with the coupled ``groups``; every joint of a group
-        must be in ``joint_names`` (:class:`CouplingError` otherwise)."""
+        must be in ``joint_names`` (:class:`CouplingError` otherwise). ``nominal_table``: the
+        rows of the robot's nominal motor coefficients (``[[motors]]`` of its description)."""
         joint_names = tuple(joint_names)
         if len(set(joint_names)) != len(joint_names):
             dup = sorted({j for j in joint_names if joint_names.count(j) > 1})
@@ -141,7 +147,7 @@ class Transmission:
         if len(set(motors)) != n:
             raise CouplingError(f"motor names collide with joint names: {motors}")
         return Transmission(jnp.asarray(T, dtype), jnp.asarray(Tinv, dtype), joint_names, tuple(motors),
-                            tuple(groups))
+                            tuple(groups), tuple(nominal_table))
 
     # --- maps --------------------------------------------------------------------------
     def _check(self, x, what):
@@ -212,24 +218,41 @@ class Transmission:
                                     f"{list(g.joints)}")
             if present:
                 groups.append(g)
-        return Transmission.create(joint_names, groups, self.T.dtype)
+        return Transmission.create(joint_names, groups, self.T.dtype, self.nominal_table)
 
     def astype(self, dtype) -> "Transmission":
         return dataclasses.replace(self, T=self.T.astype(dtype), T_inv=self.T_inv.astype(dtype))
 
 
 jax.tree_util.register_dataclass(Transmission, data_fields=["T", "T_inv"],
-                                 meta_fields=["joint_names", "motor_names", "groups"])
+                                 meta_fields=["joint_names", "motor_names", "groups", "nominal_table"])
 
 
-def icub_transmission(joint_names_or_robot, r=ICUB_PULLEY_r, R=ICUB_PULLEY_R, dtype=jnp.float64) -> Transmission:
-    """The iCub's transmission: the torso differential (eq. 5) if the robot has the three torso
-    joints, identity elsewhere. Accepts a ``Robot`` or a sequence of joint names. A robot with
-    only some of the torso joints (e.g. some of them locked) raises :class:`CouplingError`."""
-    names = tuple(getattr(joint_names_or_robot, "joint_names", joint_names_or_robot))
-    present = [j for j in ICUB_TORSO_JOINTS if j in names]
-    groups = (icub_torso_group(r, R),) if present else ()
-    if present and len(present) != 3:
-        raise CouplingError(f"the iCub torso differential couples {list(ICUB_TORSO_JOINTS)}; the robot has only "
-                            f"{present}")
-    return Transmission.create(names, groups, dtype)
+def robot_transmission(joint_names_or_robot, couplings=None, dtype=jnp.float64, overrides=None,
+                       nominal_table=None) -> Transmission:
+    """The transmission of a robot: the coupled groups of its description (``[[couplings]]``,
+    :attr:`wbc_jax.Robot.couplings`) whose joints it has, identity elsewhere.
+
+    Accepts a ``Robot`` (its couplings and nominal motor table) or a sequence of joint names
+    with ``couplings`` (``((name, mechanism, joints, motors, {parameter: value}), ...)``) and
+    ``nominal_table``. ``overrides``: ``{group: {parameter: value}}`` (e.g. other pulley radii).
+    A robot with only some of a group's joints (e.g. some of them locked) raises
+    :class:`CouplingError`."""
+    robot = joint_names_or_robot if hasattr(joint_names_or_robot, "joint_names") else None
+    names = tuple(robot.joint_names if robot is not None else joint_names_or_robot)
+    if couplings is None:
+        couplings = robot.couplings if robot is not None else ()
+    if nominal_table is None:
+        nominal_table = robot.motor_table if robot is not None else ()
+    groups = []
+    for gname, mechanism, joints, motors, params in couplings:
+        present = [j for j in joints if j in names]
+        if not present:
+            continue
+        if len(present) != len(joints):
+            raise CouplingError(f"the coupled group {gname!r} couples {list(joints)}; the robot has only {present}")
+        if mechanism not in MECHANISMS:
+            raise CouplingError(f"coupled group {gname!r}: unknown mechanism {mechanism!r}; known {list(MECHANISMS)}")
+        p = dict(params, **(overrides or {}).get(gname, {}))
+        groups.append(differential_group(gname, joints, motors, *(p[k] for k in MECHANISMS[mechanism])))
+    return Transmission.create(names, tuple(groups), dtype, nominal_table)

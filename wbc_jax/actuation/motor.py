@@ -38,7 +38,7 @@ import numpy as np
 from wbc_jax.errors import ShapeError, UnknownNameError
 
 __all__ = ["COEFFICIENT_NAMES", "MotorCoefficients", "step", "smooth_sign", "friction_voltage", "motor_voltage",
-           "motor_torque", "motor_regressor", "nominal_coefficients", "perturbed_coefficients", "NOMINAL_TABLE"]
+           "motor_torque", "motor_regressor", "nominal_coefficients", "perturbed_coefficients"]
 
 COEFFICIENT_NAMES = ("kt", "kvp", "kvn", "kcp", "kcn")
 
@@ -154,30 +154,25 @@ def motor_regressor(tau, thetadot, k_s=None):
 
 # --- nominal coefficients -----------------------------------------------------------------
 #
-# NOMINAL, not measured: plausible iCub-like values (the order of magnitude of the
-# stall torques of the iCub's brushless motors through 100:1 / 160:1 harmonic drives and of
-# the joint friction seen in the iCub's torque-control logs: about 1-2 % of full duty of
-# Coulomb friction). Each row: (pattern on the motor name, stall torque at full duty [N m],
-# viscous torque [N m s/rad], Coulomb torque [N m]). Coefficients are kt = 1 / stall,
-# kv = viscous / stall, kc = coulomb / stall, the same in both directions (a data sheet
-# does not know the asymmetry the paper observed; identification does).
-NOMINAL_TABLE = (
-    (r"(hip_pitch|hip_roll|knee)$", 60.0, 1.0, 1.0),
-    (r"(hip_yaw|ankle_pitch|ankle_roll)$", 40.0, 0.6, 0.6),
-    (r"^0B[34]M[01]$", 60.0, 1.0, 1.0),  # the three torso motors (coupled, eq. 5)
-    (r"^torso_(pitch|roll|yaw)$", 60.0, 1.0, 1.0),  # uncoupled torso (robots without the differential)
-    (r"(shoulder_pitch|shoulder_roll|shoulder_yaw)$", 40.0, 0.6, 0.6),
-    (r"elbow$", 30.0, 0.4, 0.4),
-    (r"wrist_(prosup|pitch|yaw)$", 5.0, 0.05, 0.05),
-    (r"^neck_(pitch|roll|yaw)$", 10.0, 0.1, 0.1),
-)
+# A robot's nominal (not measured) coefficients come from its description's [[motors]] table
+# (carried by its Transmission): each row (pattern on the motor name, stall torque at full
+# duty [N m], viscous torque [N m s/rad], Coulomb torque [N m]) gives kt = 1 / stall,
+# kv = viscous / stall, kc = coulomb / stall, the same in both directions (a data sheet does
+# not know the asymmetry the paper observed; identification does).
 
 
-def nominal_coefficients(motor_names, dtype=jnp.float64, table=NOMINAL_TABLE) -> MotorCoefficients:
-    """Nominal (not measured) coefficients (m,) for the named motors, from ``table``.
+def nominal_coefficients(motors, dtype=jnp.float64, table=None) -> MotorCoefficients:
+    """Nominal (not measured) coefficients (m,) of the motors of a
+    :class:`~wbc_jax.actuation.Transmission` (its robot's ``nominal_table``), or of the named
+    ``motors`` with the rows ``table`` (``((pattern, stall, viscous, coulomb), ...)``, first
+    match wins).
 
-    Raises :class:`~wbc_jax.errors.UnknownNameError` for a motor no row of the table matches.
+    Raises :class:`~wbc_jax.errors.UnknownNameError` for a motor no row of the table matches
+    (or when the robot's description has no ``[[motors]]`` table).
     """
+    if table is None:
+        table = getattr(motors, "nominal_table", ())
+    motor_names = tuple(getattr(motors, "motor_names", motors))
     rows = []
     for name in motor_names:
         for pattern, stall, visc, coul in table:

@@ -194,28 +194,38 @@ def _quat2mat(q) -> np.ndarray:
     return R.reshape(3, 3)
 
 
-_SIDES = {"left": "l", "l": "l", "right": "r", "r": "r"}
+_SIDES = {"left": 0, "l": 0, "right": 1, "r": 1}
 
 
 def sole_surface(robot, side: str, mu=None, *, dtype=None) -> ContactSurface:
-    """The iCub sole as a rectangular :class:`ContactSurface`, in the sole contact frame.
+    """A foot's sole as a rectangular :class:`ContactSurface`, in the sole contact frame.
 
-    Reads the generated model: the box geom ``{l,r}_sole_box`` and the site
-    ``{l,r}_sole_contact`` (both rigidly attached to the foot body). The box is expressed in
-    the site frame from the body-relative poses (``geom_pos/geom_quat``,
-    ``site_pos/site_quat``), which is the same at every configuration; the box face lying in
-    the site's x-y plane is the sole. The surface frame is the site frame itself
-    (``rotation = I``, ``origin = 0``): place it in the world with
-    ``surface.at(W_R_site, W_p_site)``.
+    Reads the generated model: the foot contact's box geom and its contact site (both rigidly
+    attached to the foot body; the robot description's ``[[contacts]]`` of kind ``"foot"``,
+    :attr:`wbc_jax.Robot.contacts`). The box is expressed in the site frame from the
+    body-relative poses (``geom_pos/geom_quat``, ``site_pos/site_quat``), which is the same at
+    every configuration; the box face lying in the site's x-y plane is the sole. The surface
+    frame is the site frame itself (``rotation = I``, ``origin = 0``): place it in the world
+    with ``surface.at(W_R_site, W_p_site)``.
 
-    side: ``"left"``/``"l"`` or ``"right"``/``"r"``. mu: friction coefficient; by default the
-    box geom's sliding friction in the model.
+    side: ``"left"``/``"l"`` (the first foot contact) or ``"right"``/``"r"`` (the second), or
+    a foot contact's name. mu: friction coefficient; by default the box geom's sliding
+    friction in the model.
     """
-    s = _SIDES.get(side)
-    if s is None:
-        raise UnknownNameError("sole side", side, ["left", "right"])
+    feet = robot.contacts_of_kind("foot")
+    if side in _SIDES:
+        if len(feet) != 2:
+            raise ModelError(f"sole_surface({side!r}): the robot {robot.name!r} has {len(feet)} foot contacts in its "
+                             "description, not two (left, right)")
+        foot = feet[_SIDES[side]]
+    else:
+        foot = next((c for c in feet if c.name == side), None)
+        if foot is None:
+            raise UnknownNameError("sole side or foot contact", side, ["left", "right"] + [c.name for c in feet])
+    if not foot.geoms:
+        raise ModelError(f"sole_surface: foot contact {foot.name!r} has no collision geom")
     m = robot.mj_model
-    gname, sname = f"{s}_sole_box", f"{s}_sole_contact"
+    gname, sname = foot.geoms[0], foot.name
     g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, gname)
     if g < 0:
         raise UnknownNameError("geom", gname, [m.geom(i).name for i in range(m.ngeom)])

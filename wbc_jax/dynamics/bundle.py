@@ -8,8 +8,13 @@ from wbc_jax.dynamics.frames import _frame_bias_acceleration, _frame_jacobian
 from wbc_jax.dynamics.rigid_body import _mass_matrix, _rne
 
 
-def whole_body_bundle(robot, state, frames=("l_sole", "r_sole")):
-    """``dict(M, h, J: {frame: (6, nv)}, A_G)`` computed with shared kinematics."""
+def whole_body_bundle(robot, state, frames=None):
+    """``dict(M, h, J: {frame: (6, nv)}, A_G)`` computed with shared kinematics.
+
+    ``frames``: the frames whose Jacobians are computed; default: the frames of the robot
+    description's foot contacts (e.g. the soles), none for a robot without a description."""
+    if frames is None:
+        frames = tuple(c.frame for c in robot.contacts_of_kind("foot"))
     st = S.stages(robot, state)
     M = _mass_matrix(robot, st)
     out = {"M": M, "h": _rne(robot, st), "J": {f: _frame_jacobian(robot, st, robot.frame_id(f)) for f in frames}}

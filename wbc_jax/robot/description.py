@@ -10,6 +10,8 @@ adds, as data:
 * **F/T sensors** the URDF lacks as ``<sensor type="force_torque">`` elements;
 * **torque limits** where the URDF's effort is a placeholder, with their source;
 * the **home posture** and the **joint groups** (``locked_joints`` accepts group names);
+* the **coupled transmissions** (``[[couplings]]``: joints driven through a differential, their
+  motors and the mechanism's parameters) and the **nominal motor table** (``[[motors]]``);
 * the **table scene**: which capsules rest on the table and which frame points forward.
 
 The format is versioned by its ``format`` key (:data:`FORMAT`); an unknown key, a missing
@@ -29,6 +31,7 @@ import fnmatch
 import importlib
 import importlib.metadata
 import os
+import re
 from pathlib import Path
 
 from wbc_jax.errors import ModelError, UnknownNameError
@@ -117,6 +120,8 @@ class RobotDescription:
     home: dict = dataclasses.field(default_factory=dict)
     groups: dict = dataclasses.field(default_factory=dict)
     table: TableScene | None = None
+    couplings: tuple = ()  # ((name, mechanism, joints, motors, {parameter: value}), ...)
+    motors: tuple = ()  # nominal motor table: ((pattern, stall N m, viscous N m s/rad, Coulomb N m), ...)
 
     # -- queries -----------------------------------------------------------------------
     def serves(self, name: str) -> bool:
@@ -199,7 +204,7 @@ def _callable(spec: str, desc: RobotDescription):
 
 # -- reading ----------------------------------------------------------------------------
 _TOP_KEYS = {"format", "name", "doc", "source", "match", "contacts", "capsules", "ft_sensors", "torque_limits",
-             "home", "groups", "scenes"}
+             "home", "groups", "scenes", "couplings", "motors"}
 
 
 def _check_keys(table: dict, allowed: set, where: str):
@@ -302,6 +307,30 @@ def read_description(path: str | os.PathLike) -> RobotDescription:
         t = scenes["table"]
         _check_keys(t, {"forward_frame", "support"}, f"{w} [scenes.table]")
         table = TableScene(t["forward_frame"], tuple(t["support"]))
+    couplings = []
+    for i, c in enumerate(data.get("couplings", [])):
+        cw = f"{w} couplings[{i}]"
+        _check_keys(c, {"name", "mechanism", "joints", "motors", "parameters"}, cw)
+        for k in ("name", "mechanism", "joints", "motors"):
+            if k not in c:
+                raise ModelError(f"{cw}: '{k}' is missing")
+        if len(c["joints"]) != len(c["motors"]):
+            raise ModelError(f"{cw}: {len(c['joints'])} joints and {len(c['motors'])} motors; a coupled group is square")
+        couplings.append((c["name"], c["mechanism"], tuple(c["joints"]), tuple(c["motors"]),
+                          _number_table(c.get("parameters", {}), f"{cw}.parameters")))
+    motors = []
+    for i, m in enumerate(data.get("motors", [])):
+        mw = f"{w} motors[{i}]"
+        _check_keys(m, {"pattern", "stall", "viscous", "coulomb"}, mw)
+        try:
+            re.compile(m["pattern"])
+            row = (m["pattern"], float(m["stall"]), float(m["viscous"]), float(m["coulomb"]))
+        except (KeyError, TypeError, ValueError, re.error) as e:
+            raise ModelError(f"{mw}: needs a regular expression 'pattern' and numbers 'stall', 'viscous', "
+                             f"'coulomb' ({e})") from None
+        if not row[1] > 0 or row[2] < 0 or row[3] < 0:
+            raise ModelError(f"{mw}: stall must be positive, viscous and coulomb non-negative, got {row[1:]}")
+        motors.append(row)
     urdf = src.get("urdf")
     if isinstance(urdf, dict):
         _check_keys(urdf, {"call", "args", "distribution", "path"}, f"{w} [source] urdf")
@@ -312,7 +341,8 @@ def read_description(path: str | os.PathLike) -> RobotDescription:
         contacts=tuple(contacts), capsule_links=tuple(caps.get("links", ())),
         skin_margin=None if caps.get("skin_margin") is None else float(caps["skin_margin"]), ft_sensors=tuple(fts),
         torque_limits=_number_table(data.get("torque_limits", {}), f"{w} [torque_limits]"),
-        home=_number_table(data.get("home", {}), f"{w} [home]"), groups=groups, table=table)
+        home=_number_table(data.get("home", {}), f"{w} [home]"), groups=groups, table=table,
+        couplings=tuple(couplings), motors=tuple(motors))
 
 
 def check_against_urdf(desc: RobotDescription, urdf) -> None:
@@ -342,6 +372,10 @@ def check_against_urdf(desc: RobotDescription, urdf) -> None:
         for j in joints:
             if j not in urdf.joints:
                 raise UnknownNameError(f"{where}: joint of group {g!r}", j, urdf.joints)
+    for gname, mechanism, joints, _, _ in desc.couplings:
+        for j in joints:
+            if j not in urdf.joints:
+                raise UnknownNameError(f"{where}: joint of coupled group {gname!r}", j, urdf.joints)
     for j, v in desc.torque_limits.items():
         if not v > 0:
             raise ModelError(f"{where}: torque limit of {j!r} is {v}; it must be positive")

@@ -123,8 +123,9 @@ def generate(name_or_path=DEFAULT_ROBOT, *, floating_base: bool = True, locked_j
 
 def _write_description_fields(root: ET.Element, desc: RobotDescription, locked: dict):
     """Custom text fields that carry the description into the MJCF, so that a generated file
-    is self-contained: ``contact:<name>`` (kind, frame, geoms, joints of each contact) and
-    ``group:<name>`` (joint groups; locked joints left out). Read back by
+    is self-contained: ``contact:<name>`` (kind, frame, geoms, joints of each contact),
+    ``group:<name>`` (joint groups; locked joints left out), ``coupling:<name>`` (coupled
+    transmissions) and ``motor:<k>`` (the nominal motor table, in order). Read back by
     :func:`wbc_jax.robot.loading.robot_from_mujoco`."""
     custom = root.find("custom")
     if custom is None:
@@ -136,6 +137,13 @@ def _write_description_fields(root: ET.Element, desc: RobotDescription, locked: 
                       data=f"kind={c.kind} frame={c.frame} geoms={','.join(c.geom_names)} joints={joints}")
     for g, joints in groups.items():
         ET.SubElement(custom, "text", name=f"group:{g}", data=f"joints={','.join(joints)}")
+    for gname, mechanism, joints, motors, params in desc.couplings:
+        extra = " ".join(f"{k}={v!r}" for k, v in params.items())
+        ET.SubElement(custom, "text", name=f"coupling:{gname}",
+                      data=f"mechanism={mechanism} joints={','.join(joints)} motors={','.join(motors)} {extra}".strip())
+    for k, (pattern, stall, viscous, coulomb) in enumerate(desc.motors):
+        ET.SubElement(custom, "text", name=f"motor:{k}",
+                      data=f"pattern={pattern} stall={stall!r} viscous={viscous!r} coulomb={coulomb!r}")
 
 
 def _with_description_sensors(urdf: UrdfRobot, desc: RobotDescription) -> UrdfRobot:

@@ -58,6 +58,44 @@ def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base
     return robot.with_inertial_parameters(jnp.asarray(pi, dtype=robot.inertial_params.dtype))
 
 
+def _text_fields(m: mujoco.MjModel):
+    """``[(name, {key: value})]`` of the model's custom text fields (``key=value`` words)."""
+    out = []
+    for t in range(m.ntext):
+        tname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_TEXT, t) or ""
+        adr = m.text_adr[t]
+        data = m.text_data[adr:adr + m.text_size[t]].decode().rstrip("\0")
+        out.append((tname, dict(kv.split("=", 1) for kv in data.split() if "=" in kv)))
+    return out
+
+
+def description_fields(m: mujoco.MjModel) -> tuple[tuple, tuple]:
+    """``(contacts, joint_groups)`` of a generated model: the :class:`ContactInfo` of its
+    ``contact:<name>`` text fields and the ``(group, joints)`` of its ``group:<name>`` ones,
+    in the model's order (empty for a model without a robot description)."""
+    d = _description(m)
+    return d["contacts"], d["groups"]
+
+
+def _description(m: mujoco.MjModel) -> dict:
+    contacts, groups, couplings, motors = [], [], [], []
+    for tname, fields in _text_fields(m):
+        listed = lambda k: tuple(x for x in fields.get(k, "").split(",") if x)  # noqa: E731
+        if tname.startswith("contact:"):
+            contacts.append(ContactInfo(tname[8:], fields["kind"], fields["frame"], listed("geoms"), listed("joints")))
+        elif tname.startswith("group:"):
+            groups.append((tname[6:], listed("joints")))
+        elif tname.startswith("coupling:"):
+            params = {k: float(v) for k, v in fields.items() if k not in ("mechanism", "joints", "motors")}
+            couplings.append((tname[9:], fields["mechanism"], listed("joints"), listed("motors"),
+                              tuple(sorted(params.items()))))
+        elif tname.startswith("motor:"):
+            motors.append((int(tname[6:]), (fields["pattern"], float(fields["stall"]), float(fields["viscous"]),
+                                            float(fields["coulomb"]))))
+    return dict(contacts=tuple(contacts), groups=tuple(groups), couplings=tuple(couplings),
+                motors=tuple(row for _, row in sorted(motors)))
+
+
 def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") -> Robot:
     """Build a :class:`Robot` from a compiled ``mujoco.MjModel``."""
     J = mujoco.mjtJoint
@@ -97,18 +135,8 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
             frot.append(np.eye(3))
 
     # F/T sensors, contacts and joint groups from the generator's custom text fields.
-    ft, contacts, groups = [], [], []
-    for t in range(m.ntext):
-        tname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_TEXT, t) or ""
-        adr = m.text_adr[t]
-        data = m.text_data[adr:adr + m.text_size[t]].decode().rstrip("\0")
-        fields = dict(kv.split("=", 1) for kv in data.split())
-        listed = lambda k: tuple(x for x in fields.get(k, "").split(",") if x)  # noqa: E731
-        if tname.startswith("contact:"):
-            contacts.append(ContactInfo(tname[8:], fields["kind"], fields["frame"], listed("geoms"),
-                                        listed("joints")))
-        elif tname.startswith("group:"):
-            groups.append((tname[6:], listed("joints")))
+    ft = []
+    for tname, fields in _text_fields(m):
         if not tname.startswith("ft:"):
             continue
         sname = tname[3:]
@@ -120,6 +148,7 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
             ids.append(int(m.sensor_adr[sid]))
         ft.append(FTSensor(sname, f"ft/{sname}", fields["parent"], fields["child"], fields["joint"],
                            fields["frame"], fields["direction"], ids[0], ids[1]))
+    described = _description(m)
 
     nv = m.nv
     anc = np.zeros((m.nbody, nv))
@@ -140,8 +169,9 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
         name=name, source=source, mj_model=m, floating_base=floating, joint_names=tuple(joint_names),
         body_names=body_names, frame_names=tuple(names), frame_body=np.asarray(fbody, dtype=np.int32),
         frame_pos=np.asarray(fpos, dtype=float).reshape(-1, 3), frame_rot=np.asarray(frot, dtype=float).reshape(-1, 3, 3),
-        ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1, descendants=desc, contacts=tuple(contacts),
-        joint_groups=tuple(groups),
+        ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1, descendants=desc,
+        contacts=described["contacts"], joint_groups=described["groups"], couplings=described["couplings"],
+        motor_table=described["motors"],
     )
     mx = mjx.put_model(m, impl="jax")
     return Robot.create(mx, jnp.asarray(inertial_parameters_from_mujoco(m)), info)

@@ -279,6 +279,8 @@ class RobotInfo:
     tree: Any = None  # KinematicTree, built from mj_model (index arrays of the dynamics core)
     contacts: tuple = ()  # ContactInfo of the robot description, in its order
     joint_groups: tuple = ()  # ((group name, joint names), ...) of the robot description
+    couplings: tuple = ()  # ((name, mechanism, joints, motors, ((parameter, value), ...)), ...)
+    motor_table: tuple = ()  # ((pattern, stall, viscous, coulomb), ...) nominal motor coefficients
 
     def contacts_of_kind(self, kind: str) -> tuple:
         """The :class:`ContactInfo` of ``kind`` (``"foot"`` or ``"hand"``), in description order."""
@@ -372,6 +374,23 @@ class Robot:
 
     def contacts_of_kind(self, kind: str) -> tuple:
         return self.info.contacts_of_kind(kind)
+
+    @property
+    def couplings(self) -> tuple:
+        """The coupled transmissions of the robot's description, ``((name, mechanism, joints,
+        motors, {parameter: value}), ...)`` (:func:`wbc_jax.actuation.robot_transmission`)."""
+        return tuple((n, mech, j, m, dict(p)) for n, mech, j, m, p in self.info.couplings)
+
+    @property
+    def motor_table(self) -> tuple:
+        """The nominal motor table of the robot's description (:func:`wbc_jax.actuation.nominal_coefficients`)."""
+        return self.info.motor_table
+
+    def contact_joint_masks(self, kind: str) -> np.ndarray:
+        """(n_contacts, n) bool: for each contact of ``kind`` (description order), the joints
+        that hold their posture while it is active (a hand contact's arm)."""
+        return np.array([[j in c.joints for j in self.joint_names] for c in self.contacts_of_kind(kind)],
+                        bool).reshape(-1, self.n_joints)
 
     def joint_group(self, name: str) -> tuple:
         """The joints of the description's group ``name`` that the model has."""

@@ -1,0 +1,15 @@
+"""Simulation: the plant (MJX or MuJoCo Warp), its sensors, and closed-loop rollouts.
+
+* :mod:`~wbc_jax.sim.plant`: :class:`Plant` (:func:`make_plant`), its data, ground-truth contact
+  wrenches, the MuJoCo Warp sizing and overflow flag;
+* :mod:`~wbc_jax.sim.sensors`: what the controller sees (encoders and base state, F/T readings
+  with noise, skin flags);
+* :mod:`~wbc_jax.sim.loop`: :class:`LoopConfig` and :func:`rollout`, the plant and the
+  whole-body controller (:func:`wbc_jax.control.control`) in one ``lax.scan``.
+"""
+
+from wbc_jax.sim.plant import (PLANT_IMPLS, Plant, contact_wrenches, feet_only_contacts, make_plant,  # noqa: F401
+                               plant_data, plant_for_worlds, plant_overflow, warp_unavailable)
+from wbc_jax.sim.loop import (FAST_COMPILE_OPTIONS, PARK_HEIGHT, LoopConfig, compile_and_run,  # noqa: F401
+                                 rollout)
+from wbc_jax.sim.sensors import SKIN_THRESHOLD_N, sense, skin_flags  # noqa: F401

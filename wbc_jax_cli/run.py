@@ -1,0 +1,249 @@
+"""``wbc-jax run double-support|four-contacts|counterexample|actuation-study|estimation-noise``:
+the paper's experiments and the project's studies, each into its own output folder.
+
+Every job prints a short summary of its headline results and, last, ``results in <out dir>``;
+the folder holds them all (``metrics.json`` or the study's JSON, plots, logs, ``run.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from wbc_jax_cli.common import (EXIT_FAILED, EXIT_INPUT, EXIT_OK, EXIT_USAGE, CliError, Parser, add_common,
+                                add_progress, add_robot, apply_device_and_precision, check_file, check_robot,
+                                check_with, epilog, out_dir, positive, run_recorded)
+
+# --- the summary of a closed-loop run -----------------------------------------------------------------
+
+def _mm(v):
+    return f"{1e3 * v:.3g} mm"
+
+
+#: (label, metrics key, format, text for a null value or None to leave the line out): the
+#: headline metrics of double-support and four-contacts, in this order, those the run has.
+SUMMARY_ROWS = (
+    ("CoM error RMS", "com_rms_error_m", lambda v: ", ".join(f"{a} {_mm(x)}" for a, x in zip("xyz", v)), None),
+    ("min CoP margin", "min_cop_margin_m", lambda v: _mm(v) + " (> 0: inside the soles)", None),
+    ("fell", "fell", lambda v: "yes" if v else "no", None),
+    ("TSID ok", "tsid_ok_fraction", lambda v: f"{100 * v:.4g} % of the control steps", None),
+    ("FSM states visited", "fsm_states_visited", lambda v: " -> ".join(f"S{s}" for s in v), None),
+    ("arm force error", "arm_force_rel_error", lambda v: f"{100 * v:.3g} % of f_d (worst, regulated window)",
+     "not measured (see arms_never_touched)"),
+    ("feet CoP shift", "feet_cop_shift_m", _mm, None),
+    ("torque estimation RMS", "torque_estimation_rms_Nm", lambda v: f"{v:.3g} N m", None),
+)
+
+
+def summary_lines(metrics: dict) -> list[str]:
+    """A few lines with the headline metrics of a closed-loop run (the keys it has)."""
+    rows = []
+    for label, key, fmt, null in SUMMARY_ROWS:
+        if key not in metrics or (metrics[key] is None and null is None):
+            continue
+        rows.append((label, null if metrics[key] is None else fmt(metrics[key])))
+    if all(k in metrics for k in ("duration_s", "batch", "sim_seconds_per_wall_second", "compile_s")):
+        rows.append(("simulated", f"{metrics['duration_s']:g} s x {metrics['batch']} robot(s), "
+                                  f"{metrics['sim_seconds_per_wall_second']:.3g} simulated s per wall s "
+                                  f"(compiled in {metrics['compile_s']:.3g} s)"))
+    width = max((len(label) for label, _ in rows), default=0)
+    return [f"{label:<{width}}  {text}" for label, text in rows]
+
+
+# --- the jobs ----------------------------------------------------------------------------------------
+
+def _check_actuation_options(args):
+    if args.actuation != "motor":
+        given = [o for o, v in (("--motor-params", args.motor_params), ("--true-motor-params", args.true_motor_params))
+                 if v is not None]
+        if args.delay_compensation:
+            given.append("--delay-compensation")
+        if given:
+            raise CliError(f"{', '.join(given)} only apply with --actuation motor", EXIT_USAGE)
+    for opt, v in (("--motor-params", args.motor_params), ("--true-motor-params", args.true_motor_params)):
+        if v is not None:
+            check_file(v, f"{opt} file")
+    if args.torque_ks != "plant":
+        try:
+            float(args.torque_ks)
+        except ValueError:
+            raise CliError(f"--torque-ks must be 'plant' or a number, got {args.torque_ks!r}", EXIT_USAGE) from None
+
+
+def _closed_loop_job(module, args, argv):
+    check_robot(args.robot)
+    positive(args, "batch", "duration", "render_frames")
+    positive(args, "gif_frames", "ft_noise", allow_zero=("gif_frames", "ft_noise"))
+    _check_actuation_options(args)
+    check_with(module.check_arguments, args)  # the experiment's own options
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+    args.float32 = args.precision == "float32"
+    args.progress = False if args.no_progress else None
+    args.print_metrics = False  # summary_lines instead of the whole metrics.json
+
+    def job():
+        try:
+            metrics = module.run(args)
+        except SystemExit as e:  # a bad parameter file is reported by the experiment as SystemExit("error: ...")
+            if isinstance(e.code, str):
+                raise CliError(e.code.removeprefix("error: "), EXIT_INPUT) from None
+            raise
+        for line in summary_lines(metrics):
+            print(line)
+        print(f"results in {out}")
+        fell = bool(metrics.get("fell"))
+        if fell:
+            print("the robot fell (metrics.json: fell = true)", file=sys.stderr)
+        return (EXIT_FAILED if fell else EXIT_OK), {"metrics": "metrics.json", "fell": fell}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _run_double_support(args, argv):
+    from experiments import double_support
+
+    return _closed_loop_job(double_support, args, argv)
+
+
+def _run_four_contacts(args, argv):
+    from experiments import four_contacts
+
+    return _closed_loop_job(four_contacts, args, argv)
+
+
+def _run_counterexample(args, argv):
+    positive(args, "n_taus")
+    if args.n_taus < 3:
+        raise CliError("--n-taus must be >= 3 (a sweep needs a flat and a tipping torque)", EXIT_USAGE)
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import counterexample as C
+
+        C.main(["--out", str(out), "--n-taus", str(args.n_taus)] + (["--no-plot"] if args.no_plot else []))
+        m = json.loads((out / "metrics.json").read_text())
+        ok = bool(m["gcop_inside_support_hull"] and m["sim_feet_tip_inward_above_bound"])
+        print(f"results in {out}")
+        if not ok:
+            print("the counterexample's checks failed (metrics.json)", file=sys.stderr)
+        return (EXIT_OK if ok else EXIT_FAILED), {"metrics": "metrics.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _run_actuation_study(args, argv):
+    check_robot(args.robot)
+    positive(args, "duration", "log_duration")
+    from experiments.double_support import check_arguments
+
+    check_with(check_arguments, args)  # as `python -m experiments.actuation_study` checks its options
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import actuation_study
+
+        extra = sum((["--" + k.replace("_", "-"), str(v)] for k, v in (
+            ("duration", args.duration), ("log_duration", args.log_duration), ("ft_noise", args.ft_noise))
+            if v is not None), [])
+        actuation_study.main(["--out", str(out), "--robot", args.robot, "--true-motor-seed", str(args.seed)] + extra)
+        print(f"results in {out}")
+        return EXIT_OK, {}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _run_estimation_noise(args, argv):
+    positive(args, "cases")
+    positive(args, "sigma_force", "sigma_torque", allow_zero=("sigma_force", "sigma_torque"))
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import estimation_noise
+
+        res = estimation_noise.run(args.cases, args.sigma_force, args.sigma_torque, seed=args.seed)
+        (out / "metrics.json").write_text(json.dumps(res, indent=2) + "\n")
+        print(f"force error median {res['force_error_N']['median']:.3g} N (p95 {res['force_error_N']['p95']:.3g}), "
+              f"torque error median {res['torque_error_Nm']['median']:.3g} N m, joint-torque error median "
+              f"{res['joint_torque_error_Nm']['median']:.3g} N m over {res['cases']} cases")
+        print(f"results in {out}")
+        return EXIT_OK, {"metrics": "metrics.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+# --- the parser --------------------------------------------------------------------------------------
+
+def register(sub):
+    """Add ``run`` and its experiments to the subcommands ``sub`` of ``wbc-jax``."""
+    pr = sub.add_parser("run", help="the paper's experiments and the project's studies",
+                        description="Run an experiment; each writes metrics.json, plots, logs and run.json "
+                                    "into --out.")
+    rs = pr.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=Parser)
+    from experiments import double_support, four_contacts
+
+    p = rs.add_parser("double-support", help="§4.4 first experiment: CoM sinusoid on both feet (Fig. 7-8)",
+                      description="Paper §4.4, first experiment: the iCub balances on both feet while its CoM "
+                                  "follows a 0.02 m, 0.15 Hz sinusoid (eq. 18) sideways; MJX plant at 1 kHz, "
+                                  "controller at 100 Hz.",
+                      epilog=epilog("wbc-jax run double-support --out results/double_support",
+                                    "Writes OUT/metrics.json, OUT/double_support.png (Fig. 7-8 analogues), "
+                                    "OUT/logs.npz, OUT/scene.mjb, OUT/filmstrip.png and OUT/rollout.gif (batch 1, "
+                                    "unless --no-render) and OUT/run.json. Exit 1 if the robot fell."))
+    add_robot(p)
+    add_common(p, "results/double_support")
+    add_progress(p)
+    double_support.add_arguments(p)
+    p.set_defaults(func=_run_double_support)
+    p = rs.add_parser("four-contacts", help="§4.4 second experiment: feet and forearms on a table (Fig. 9-10)",
+                      description="Paper §4.4, second experiment: the iCub lowers its arms onto a table; the skin "
+                                  "drives the FSM S1-S5 and the arm contacts are force-regulated (f_d).",
+                      epilog=epilog("wbc-jax run four-contacts --out results/four_contacts",
+                                    "Writes OUT/metrics.json, OUT/four_contacts.png (Fig. 9-10 analogues), "
+                                    "OUT/logs.npz, OUT/scene.mjb, OUT/filmstrip.png and OUT/rollout.gif (batch 1, "
+                                    "unless --no-render) and OUT/run.json. Runs in float64. Exit 1 if the robot "
+                                    "fell."))
+    add_robot(p)
+    add_common(p, "results/four_contacts", precisions=("float64",))
+    add_progress(p)
+    four_contacts.add_arguments(p)
+    p.set_defaults(func=_run_four_contacts)
+    p = rs.add_parser("counterexample", help="Appendix B: the global CoP stays inside while both feet tip",
+                      description="The counterexample of Appendix B: statics, pivoting dynamics and an MJX "
+                                  "sweep of the two-feet linkage; the bound tau = m g l / 6.",
+                      epilog=epilog("wbc-jax run counterexample --out results/counterexample",
+                                    "Writes OUT/metrics.json, OUT/counterexample.png and OUT/run.json. Runs in "
+                                    "float64. Exit 1 if a check fails (GCoP outside the hull, feet not tipping "
+                                    "inward)."))
+    p.add_argument("--n-taus", type=int, default=41, help="batch size of each MJX sweep (default 41)")
+    p.add_argument("--no-plot", action="store_true", help="do not draw OUT/counterexample.png (metrics only)")
+    add_common(p, "results/counterexample", batch=False, seed=False, precisions=("float64",))
+    p.set_defaults(func=_run_counterexample)
+    p = rs.add_parser("actuation-study", help="closed-loop torque control through the motors: how well must "
+                                              "the motor coefficients be known",
+                      description="The double-support experiment through the motor model (eq. 3-4) with true, "
+                                  "nominal, wrong and fitted controller coefficients, in one batched rollout.",
+                      epilog=epilog("wbc-jax run actuation-study --out results/actuation_study",
+                                    "Writes OUT/actuation_study.json (and .md), the motor parameter files, the "
+                                    "simulated motor log and OUT/run.json; --seed is the seed of the plant's true "
+                                    "coefficients."))
+    add_robot(p)
+    add_common(p, "results/actuation_study", batch=False, precisions=("float64",))
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default 21.5)")
+    p.add_argument("--log-duration", type=float, default=None, help="s of simulated excitation log (default 60)")
+    p.add_argument("--ft-noise", type=float, default=None, help="F/T force noise std (N)")
+    p.set_defaults(func=_run_actuation_study)
+    p = rs.add_parser("estimation-noise", help="external-wrench estimation error under F/T noise",
+                      description="External-wrench and joint-torque estimation error under F/T noise over random "
+                                  "MuJoCo cases (wrenches on both feet and both forearms).",
+                      epilog=epilog("wbc-jax run estimation-noise --cases 200 --out results/estimation_noise"))
+    p.add_argument("--cases", type=int, default=1000,
+                   help="random cases (robot state, motor torques, wrenches on both feet and forearms) estimated "
+                        "in one batch (default 1000)")
+    p.add_argument("--sigma-force", type=float, default=0.5, help="F/T force noise std, N")
+    p.add_argument("--sigma-torque", type=float, default=0.02, help="F/T torque noise std, N m")
+    add_common(p, "results/estimation_noise", batch=False, precisions=("float64",))
+    p.set_defaults(func=_run_estimation_noise)
