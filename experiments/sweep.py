@@ -79,7 +79,7 @@ including the fall; ``fell`` and ``fall_time_s`` as without it), and it counts
 (``summary.json`` also gives ``simulated_robot_seconds``). The MuJoCo C baseline
 (:mod:`experiments.sweep_baseline`) stops its rollouts at the fall and counts the same way.
 Rollouts that do not fall take the same steps and get the same metrics (checked to 1e-9 in
-``tests/test_stop_at_fall.py``).
+``tests/sim/test_stop_at_fall.py``).
 
 **Bad input** raises before anything is written: an unknown parameter
 (:class:`wbc_jax.errors.UnknownNameError`), an empty or inconsistent design

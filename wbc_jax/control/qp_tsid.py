@@ -287,7 +287,9 @@ def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence
         (z: the surface normal, into the robot; a point contact's normal is ``R_k[:, 2]``).
       rectangles: (m, 4) ``(x_min, x_max, y_min, y_max)`` of each surface contact's support
         rectangle in its contact axes, relative to the contact point (ignored for points).
-      com: (3,). f_grav: (6,) ``[m g; 0]``. hdot_star: (6,) eq. 13.
+      com: (3,). f_grav: (6,) the gravity wrench on the robot at its CoM, ``[m g; 0]`` with ``g`` the
+        gravity *vector* (``robot.mjx_model.opt.gravity``, e.g. ``(0, 0, -9.81)``): its third entry is
+        ``-m 9.81``, not ``+m 9.81``. hdot_star: (6,) eq. 13.
       qdd_star: (n,) the postural reference (eq. 12). tau_max: (n,) (``inf``: unlimited).
       mu: () friction coefficient. f_min: () minimum normal force. cop_margin: () distance
         kept from the rectangle borders.

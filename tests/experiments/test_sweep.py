@@ -29,7 +29,7 @@ from experiments.sweep_loop import METRICS, PARAMETERS
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
-ROOT = Path(__file__).resolve().parent.parent  # (the session's compilation cache: tests/conftest.py)
+ROOT = Path(__file__).resolve().parents[2]  # (the session's compilation cache: tests/conftest.py)
 
 SIZE, CHUNK = 16, 8  # two chunks, each 2 rollouts on each of the 4 devices
 
@@ -83,7 +83,7 @@ def test_default_design_and_grid_counts():
     assert t["friction"].shape == (5,) and np.all((t["friction"] >= 0.5) & (t["friction"] <= 1.0))
 
 
-@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "experiments" / "designs").glob("*.json")),
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "experiments" / "designs").glob("*.json")),
                          ids=lambda p: p.stem)
 def test_every_shipped_design_is_valid_and_expands_to_its_size(path):
     d = S.normalize_design(S.load_design(str(path)))
@@ -93,7 +93,7 @@ def test_every_shipped_design_is_valid_and_expands_to_its_size(path):
 
 
 def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solver():
-    path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_fast_plant.json"
+    path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_fast_plant.json"
     fast, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
     assert (fast["solver_iterations"], fast["solver_ls_iterations"]) == (4, 8)
     assert (default["solver_iterations"], default["solver_ls_iterations"]) == (0, 0)
@@ -102,7 +102,7 @@ def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solv
 
 
 def test_shipped_fast_feet_design_combines_the_capped_solver_and_the_feet_contacts():
-    designs = Path(__file__).resolve().parents[1] / "experiments" / "designs"
+    designs = Path(__file__).resolve().parents[2] / "experiments" / "designs"
     both, fast, feet = (S.normalize_design(S.load_design(str(designs / f"default_{k}.json")))
                         for k in ("fast_feet", "fast_plant", "feet_contacts"))
     assert (both["solver_iterations"], both["solver_ls_iterations"], both["plant_contacts"]) == (4, 8, "feet")
@@ -118,7 +118,7 @@ def test_bent_knees_design_is_the_default_study_from_the_crouched_posture():
     from experiments.double_support import bent_knee_posture
     from experiments.sweep_loop import BaseSpec, make_base
 
-    path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_bent_knees.json"
+    path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_bent_knees.json"
     bent, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
     assert bent["knee_bend"] == 0.4 and "knee_bend" not in default
     assert {k: bent[k] for k in default if k != "name"} == {k: default[k] for k in default if k != "name"}
@@ -140,7 +140,7 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     import wbc_jax
     from wbc_jax.sim import feet_only_contacts, make_plant
 
-    path = Path(__file__).resolve().parents[1] / "experiments" / "designs" / "default_feet_contacts.json"
+    path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_feet_contacts.json"
     feet, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
     assert (feet["plant_contacts"], default["plant_contacts"]) == ("feet", "all")
     same = {k for k in default if k not in ("name", "plant_contacts")}

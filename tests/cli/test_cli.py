@@ -29,7 +29,7 @@ from wbc_jax_cli import main as cli
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHARED = Path(tempfile.mkdtemp(prefix="wbc_jax_cli_"))  # the examples' results/ (shared with the notebooks)
 TINY = {
     # (double support: the metrics' window starts after the 1 s of settling)
@@ -205,10 +205,9 @@ def test_parser_float64_only_jobs_offer_only_float64():
     assert code == cli.EXIT_USAGE and "invalid choice: 'float32'" in err
 
 
-def test_run_summary_usage_instead_of_the_metrics_json(capsys):
-    """The closed-loop jobs print a few headline metrics, not the experiment's JSON dump."""
-    import types
-
+def test_run_summary_usage_instead_of_the_metrics_json():
+    """The closed-loop jobs print a few headline metrics, not the experiment's JSON dump (the
+    examples' own output: test_closed_loop_examples_write_their_folder)."""
     from wbc_jax_cli import run as R
 
     lines = R.summary_lines({"com_rms_error_m": [1e-4, 2e-3, 3e-5], "min_cop_margin_m": 0.0123, "fell": False,
@@ -219,12 +218,6 @@ def test_run_summary_usage_instead_of_the_metrics_json(capsys):
     assert "y 2 mm" in lines[0] and "12.3 mm" in lines[1] and lines[2].endswith("no")
     four = R.summary_lines({"fsm_states_visited": [1, 2, 5], "arm_force_rel_error": None})
     assert four[0].endswith("S1 -> S2 -> S5") and "not measured" in four[1]
-    mod = types.ModuleType("fake_experiment")
-    exec("import json\ndef run():\n    print('wrote x')\n    print(json.dumps({'a': 1}, indent=2))\n"
-         "    print('{not json')\n    return 1\n", mod.__dict__)
-    with R._metrics_json_not_printed(mod):
-        assert mod.run() == 1
-    assert capsys.readouterr().out == "wrote x\n{not json\n" and "print" not in vars(mod)
 
 
 def test_models_list_inspect_build(tmp_path):
@@ -355,6 +348,9 @@ def test_closed_loop_examples_write_their_folder(name):
     assert m["fell"] is False and m["duration_s"] == pytest.approx(duration)
     assert m["joints_at_limit"] == {} and 0 < m["posture_rms_error_rad"] <= m["max_posture_error_rad"]
     assert "compiled in" in log  # the progress lines: compilation shown apart from the run
+    # the summary, not the experiment's whole metrics.json, and where the results are, last
+    assert '"com_rms_error_m"' not in log and "CoM error RMS" in log
+    assert "results in " in log and folder.name in log.split("results in ")[-1].splitlines()[0]
     import mujoco
 
     model = mujoco.MjModel.from_binary_path(str(folder / "scene.mjb"))
@@ -527,7 +523,7 @@ def test_notebooks_are_stored_without_outputs():
 @pytest.mark.parametrize("path", [p for p in NOTEBOOKS if "sweep" not in p.stem], ids=lambda p: p.stem)
 def test_notebook_runs(path, monkeypatch):
     """Each notebook at reduced size on the examples' results (the sweep study's notebook runs in
-    tests/test_sweep.py, on the reference sweep)."""
+    tests/experiments/test_sweep.py, on the reference sweep)."""
     if "paper" in path.stem:
         for name in ("double-support", "four-contacts"):
             code, _, log = closed_loop_run(name)

@@ -2,11 +2,11 @@
 MJX's forward pass and of the controller (what keeps its compilation short).
 
 Where the closed loop itself is tested: batches of rollouts against single rollouts, over
-controller gains, model errors and noise (tests/test_sweep.py: every rollout of a sharded,
+controller gains, model errors and noise (tests/experiments/test_sweep.py: every rollout of a sharded,
 chunked sweep against the same rollout alone); lanes of a vmapped batch independent of each
-other, the motors, the estimator and the fallbacks in the loop (tests/test_closed_loop_actuation.py);
+other, the motors, the estimator and the fallbacks in the loop (tests/sim/test_closed_loop_actuation.py);
 the two experiments of the paper, the four-contact FSM and the arm-force regulation
-(tests/test_cli.py, the `run double-support` and `run four-contacts` examples)."""
+(tests/cli/test_cli.py, the `run double-support` and `run four-contacts` examples)."""
 
 import jax
 import numpy as np

@@ -2,7 +2,7 @@
 
 References: ProxQP (``proxsuite``) on the same QP, the contact-wrench-cone inequalities
 checked row by row in the feet frames, the torque limits of the MuJoCo model, central finite
-differences. The QPs of the two-foot TSID have the sizes of ``tests/test_qp.py`` (50, 18, 98),
+differences. The QPs of the two-foot TSID have the sizes of ``tests/control/test_qp.py`` (50, 18, 98),
 and the same reference.
 """
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import random_state
-from tests.test_qp import reference
+from tests.control.test_qp import reference
 from wbc_jax.control import qp as QP
 from wbc_jax.control import qp_tsid as QT
 from wbc_jax.dynamics import controller_quantities, total_mass

@@ -163,7 +163,7 @@ def test_estimator_in_the_loop(loop):
     """Zero F/T noise, the controller's model equal to the plant's.
 
     With the plant's own accelerations (row 2) the estimate must equal MuJoCo's joint torques to
-    the precision the estimator reaches against MuJoCo C in tests/test_estimation.py (1e-6 of the
+    the precision the estimator reaches against MuJoCo C in tests/estimation/test_estimation.py (1e-6 of the
     torque scale): every input is then exact, so any larger difference is a wiring error (contacts,
     sensor timing or sign, damping cancellation).
 

@@ -10,7 +10,7 @@ import pytest
 
 
 # Reverse mode through 5 control periods of the MJX iCub compiles for about 4 minutes on a 2-core
-# CPU, too long for the default suite: run it with ``pytest -m expensive tests/test_tune.py``
+# CPU, too long for the default suite: run it with ``pytest -m expensive tests/experiments/test_tune.py``
 # (``python -m experiments.tune`` prints the same check on every run).
 @pytest.mark.slow
 @pytest.mark.expensive
