@@ -9,22 +9,22 @@ import mujoco
 import numpy as np
 import pytest
 
-from wbc_jax import actuation as A
+from wbc_jax import actuation
 from wbc_jax.errors import ShapeError, UnknownNameError
 
-COEFS = A.COEFFICIENT_NAMES
+COEFS = actuation.COEFFICIENT_NAMES
 
 
 def random_coeffs(rng, m, dtype=jnp.float64):
     """Positive, asymmetric coefficients of iCub-like magnitude."""
     kt = rng.uniform(0.01, 0.05, m)
-    return A.MotorCoefficients.create(kt, kt * rng.uniform(0.3, 2.0, m), kt * rng.uniform(0.3, 2.0, m),
+    return actuation.MotorCoefficients.create(kt, kt * rng.uniform(0.3, 2.0, m), kt * rng.uniform(0.3, 2.0, m),
                                       kt * rng.uniform(0.2, 2.0, m), kt * rng.uniform(0.2, 2.0, m), dtype=dtype)
 
 
 @pytest.fixture(scope="module")
 def tr(icub):
-    return A.robot_transmission(icub)
+    return actuation.robot_transmission(icub)
 
 
 # --- eq. 5-6 ------------------------------------------------------------------------------------
@@ -34,7 +34,7 @@ ICUB_PULLEYS = (0.022, 0.04)  # r, R of models/icub.toml's torso coupling
 
 @pytest.mark.parametrize("r,R", [ICUB_PULLEYS, (0.01, 0.05), (0.03, 0.02)])
 def test_torso_inverse_transpose_is_eq6(r, R):
-    T = np.asarray(A.torso_coupling(r, R))
+    T = np.asarray(actuation.torso_coupling(r, R))
     eq5 = np.array([[r / R, r / (2 * R), r / (2 * R)], [0, 0.5, 0.5], [0, -0.5, 0.5]])
     eq6 = np.array([[R / r, 0, 0], [-1, 1, 1], [0, -1, 1]])  # T^-T as printed in the paper
     np.testing.assert_allclose(T, eq5, rtol=0, atol=1e-15)
@@ -85,7 +85,7 @@ def test_power_is_conserved_and_maps_invert(tr):
 
 def test_torso_coupling_gradient_closed_form():
     """d/dr (T^-T)[0, 0] = d/dr (R / r) = -R / r^2; d/dR = 1 / r (autodiff through the inverse)."""
-    f = lambda r, R: jnp.linalg.inv(A.torso_coupling(r, R)).T[0, 0]  # noqa: E731
+    f = lambda r, R: jnp.linalg.inv(actuation.torso_coupling(r, R)).T[0, 0]  # noqa: E731
     r, R = 0.022, 0.04
     gr, gR = jax.grad(f, argnums=(0, 1))(r, R)
     assert gr == pytest.approx(-R / r ** 2, rel=1e-12)
@@ -93,9 +93,9 @@ def test_torso_coupling_gradient_closed_form():
 
 
 def test_transmission_errors(icub, tr):
-    with pytest.raises(A.CouplingError, match="torso_yaw"):
-        A.robot_transmission([j for j in icub.joint_names if j != "torso_yaw"], couplings=icub.couplings)
-    with pytest.raises(A.CouplingError, match=r"log or select all of"):
+    with pytest.raises(actuation.CouplingError, match="torso_yaw"):
+        actuation.robot_transmission([j for j in icub.joint_names if j != "torso_yaw"], couplings=icub.couplings)
+    with pytest.raises(actuation.CouplingError, match=r"log or select all of"):
         tr.restrict(["torso_pitch", "torso_roll", "r_knee"])
     with pytest.raises(UnknownNameError, match="no_such_joint"):
         tr.restrict(["no_such_joint"])
@@ -105,19 +105,19 @@ def test_transmission_errors(icub, tr):
         tr.motor_index("torso_yaw")
     sub = tr.restrict(["r_knee", "torso_yaw", "torso_roll", "torso_pitch"])
     assert sub.motor_names == ("r_knee", "0B4M0", "0B3M0", "0B3M1")
-    np.testing.assert_allclose(np.asarray(sub.T)[1:, 1:], np.asarray(A.torso_coupling(*ICUB_PULLEYS)), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(sub.T)[1:, 1:], np.asarray(actuation.torso_coupling(*ICUB_PULLEYS)), atol=1e-15)
 
 
 # --- eq. 3 --------------------------------------------------------------------------------------
 
 def test_eq3_by_hand():
-    c = A.MotorCoefficients.create(2.0, 0.3, 0.5, 0.7, 1.1)
+    c = actuation.MotorCoefficients.create(2.0, 0.3, 0.5, 0.7, 1.1)
     tau = 1.5
-    assert float(A.motor_voltage(c, tau, 2.0)) == pytest.approx(2 * 1.5 + 0.3 * 2 + 0.7)
-    assert float(A.motor_voltage(c, tau, -2.0)) == pytest.approx(2 * 1.5 + 0.5 * -2 - 1.1)
-    assert float(A.motor_voltage(c, tau, 0.0)) == pytest.approx(2 * 1.5)
+    assert float(actuation.motor_voltage(c, tau, 2.0)) == pytest.approx(2 * 1.5 + 0.3 * 2 + 0.7)
+    assert float(actuation.motor_voltage(c, tau, -2.0)) == pytest.approx(2 * 1.5 + 0.5 * -2 - 1.1)
+    assert float(actuation.motor_voltage(c, tau, 0.0)) == pytest.approx(2 * 1.5)
     # eq. 4's smoothing: tanh(k_s thd) in place of sign
-    assert float(A.motor_voltage(c, tau, -0.01, k_s=50.0)) == pytest.approx(3.0 - 0.005 - 1.1 * np.tanh(0.5))
+    assert float(actuation.motor_voltage(c, tau, -0.01, k_s=50.0)) == pytest.approx(3.0 - 0.005 - 1.1 * np.tanh(0.5))
 
 
 @pytest.mark.parametrize("k_s", [None, 30.0])
@@ -127,18 +127,18 @@ def test_inverse_motor_model_inverts_forward(k_s):
     tau = rng.normal(size=(50, 6)) * 10
     thd = rng.normal(size=(50, 6))
     thd[:5] = 0.0  # the sign at zero
-    V = A.motor_voltage(c, tau, thd, k_s)
-    np.testing.assert_allclose(A.motor_torque(c, V, thd, k_s), tau, rtol=1e-12, atol=1e-12)
+    V = actuation.motor_voltage(c, tau, thd, k_s)
+    np.testing.assert_allclose(actuation.motor_torque(c, V, thd, k_s), tau, rtol=1e-12, atol=1e-12)
     V2 = rng.uniform(-1, 1, size=(50, 6))
-    np.testing.assert_allclose(A.motor_voltage(c, A.motor_torque(c, V2, thd, k_s), thd, k_s), V2, atol=1e-13)
+    np.testing.assert_allclose(actuation.motor_voltage(c, actuation.motor_torque(c, V2, thd, k_s), thd, k_s), V2, atol=1e-13)
 
 
 def test_regressor_is_linear_form():
     rng = np.random.default_rng(2)
     c = random_coeffs(rng, 4)
     tau, thd = rng.normal(size=(30, 4)), rng.normal(size=(30, 4))
-    Phi = A.motor_regressor(tau, thd)
-    np.testing.assert_allclose(jnp.einsum("tmi,mi->tm", Phi, c.to_array()), A.motor_voltage(c, tau, thd),
+    Phi = actuation.motor_regressor(tau, thd)
+    np.testing.assert_allclose(jnp.einsum("tmi,mi->tm", Phi, c.to_array()), actuation.motor_voltage(c, tau, thd),
                                rtol=1e-13, atol=1e-14)
 
 
@@ -160,30 +160,30 @@ def test_gradients_wrt_coefficients_match_finite_differences(k_s):
     w = rng.normal(size=(20, 3))
 
     def fwd(x):
-        return jnp.sum(w * A.motor_voltage(A.MotorCoefficients.from_array(x), tau, thd, k_s))
+        return jnp.sum(w * actuation.motor_voltage(actuation.MotorCoefficients.from_array(x), tau, thd, k_s))
 
     def inv(x):
-        return jnp.sum(w * A.motor_torque(A.MotorCoefficients.from_array(x), V, thd, k_s))
+        return jnp.sum(w * actuation.motor_torque(actuation.MotorCoefficients.from_array(x), V, thd, k_s))
 
     for f in (fwd, inv):
         g = np.asarray(jax.grad(f)(jnp.asarray(x0)))
         g_fd = _fd_grad(lambda x: float(f(jnp.asarray(x))), x0)
         np.testing.assert_allclose(g, g_fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(g_fd)))
     # eq. 3 is linear: its gradient is the regressor
-    g = jax.grad(lambda cc: jnp.sum(A.motor_voltage(cc, tau[0], thd[0], k_s)))(c)
-    np.testing.assert_allclose(g.to_array(), A.motor_regressor(tau[0], thd[0], k_s), rtol=1e-14, atol=1e-15)
+    g = jax.grad(lambda cc: jnp.sum(actuation.motor_voltage(cc, tau[0], thd[0], k_s)))(c)
+    np.testing.assert_allclose(g.to_array(), actuation.motor_regressor(tau[0], thd[0], k_s), rtol=1e-14, atol=1e-15)
 
 
 def test_nominal_coefficients(tr):
-    c = A.nominal_coefficients(tr)
+    c = actuation.nominal_coefficients(tr)
     x = np.asarray(c.to_array())
     assert x.shape == (tr.n, 5) and np.all(x > 0)
     stall = 1 / x[:, 0]
     knee, wrist = tr.motor_index("r_knee"), tr.motor_index("r_wrist_pitch")
     assert stall[knee] > stall[wrist]
     with pytest.raises(UnknownNameError, match="gripper"):
-        A.nominal_coefficients(["gripper"], table=tr.nominal_table)
-    true = A.perturbed_coefficients(c, jax.random.PRNGKey(0), 0.3)
+        actuation.nominal_coefficients(["gripper"], table=tr.nominal_table)
+    true = actuation.perturbed_coefficients(c, jax.random.PRNGKey(0), 0.3)
     ratio = np.asarray(true.to_array()) / x
     assert np.all((ratio >= 0.7) & (ratio <= 1.3)) and np.any(np.abs(ratio - 1) > 0.1)
     assert np.any(np.asarray(true.kcp) != np.asarray(true.kcn))
@@ -192,7 +192,7 @@ def test_nominal_coefficients(tr):
 # --- eq. 4 --------------------------------------------------------------------------------------
 
 def _gains(m, **kw):
-    return A.TorqueControlGains.create(m, **kw)
+    return actuation.TorqueControlGains.create(m, **kw)
 
 
 def test_feedforward_inverts_plant_through_coupling(tr):
@@ -201,11 +201,11 @@ def test_feedforward_inverts_plant_through_coupling(tr):
     c = random_coeffs(rng, tr.n)
     gains = _gains(tr.n, v_max=1e6)
     tau_d, qdot = rng.normal(size=tr.n) * 5, rng.normal(size=tr.n) * 0.2
-    V, st = A.actuation_command(tr, c, gains, A.init_torque_control_state(tr.n), tau_d, tau_d, qdot, 0.01)
+    V, st = actuation.actuation_command(tr, c, gains, actuation.init_torque_control_state(tr.n), tau_d, tau_d, qdot, 0.01)
     thd = tr.motor_velocity(qdot)
-    np.testing.assert_allclose(V, A.motor_voltage(c, tr.motor_torque(tau_d), thd, gains.k_s), rtol=1e-13)
+    np.testing.assert_allclose(V, actuation.motor_voltage(c, tr.motor_torque(tau_d), thd, gains.k_s), rtol=1e-13)
     np.testing.assert_array_equal(st.integral, 0.0)
-    tau = A.plant_joint_torque(tr, c, V, qdot, k_s=gains.k_s)
+    tau = actuation.plant_joint_torque(tr, c, V, qdot, k_s=gains.k_s)
     np.testing.assert_allclose(tau, tau_d, rtol=1e-12, atol=1e-12)
 
 
@@ -215,24 +215,24 @@ def test_pi_closed_form():
     c = random_coeffs(rng, m)
     g = _gains(m, kp=kp, ki=ki, integral_limit=1e9, v_max=1e9)
     tau_d, thd, err = rng.normal(size=m), rng.normal(size=m), np.array([0.3, -0.2, 0.05])
-    st = A.init_torque_control_state(m)
+    st = actuation.init_torque_control_state(m)
     for k in range(1, 6):
-        V, st = A.torque_control_step(c, g, st, tau_d, tau_d + err, thd, dt)
+        V, st = actuation.torque_control_step(c, g, st, tau_d, tau_d + err, thd, dt)
         np.testing.assert_allclose(st.integral, k * err * dt, rtol=1e-13)
-        ff = np.asarray(A.friction_voltage(c, thd, g.k_s))
+        ff = np.asarray(actuation.friction_voltage(c, thd, g.k_s))
         np.testing.assert_allclose(V, np.asarray(c.kt) * (tau_d - kp * err - ki * k * err * dt) + ff, rtol=1e-12)
 
 
 def test_anti_windup():
     m, dt = 1, 0.01
-    c = A.MotorCoefficients.create([0.02], [0.0], [0.0], [0.0], [0.0])
+    c = actuation.MotorCoefficients.create([0.02], [0.0], [0.0], [0.0], [0.0])
     g = _gains(m, kp=0.0, ki=10.0, integral_limit=1e9, v_max=0.5)
-    st = A.init_torque_control_state(m)
+    st = actuation.init_torque_control_state(m)
     # desired 20 N m (V = 0.4, unsaturated); estimate 40 N m below: the integral drives V down to -0.5
     tau_d, tau_hat = np.array([20.0]), np.array([-20.0])
     hist = []
     for _ in range(40):
-        V, st = A.torque_control_step(c, g, st, tau_d, tau_hat, np.zeros(1), dt)
+        V, st = actuation.torque_control_step(c, g, st, tau_d, tau_hat, np.zeros(1), dt)
         hist.append((float(V[0]), float(st.integral[0])))
     Vs, Is = np.array(hist).T
     sat = np.flatnonzero(Vs >= 0.5 - 1e-15)
@@ -242,13 +242,13 @@ def test_anti_windup():
     assert -0.5 - 40 * dt <= Is.min() < -0.5
     np.testing.assert_array_equal(Is[sat[0]:], Is[sat[0]])
     # the error reverses: the integral moves at once (no wound-up store to unwind)
-    V, st2 = A.torque_control_step(c, g, st, tau_d, np.array([60.0]), np.zeros(1), dt)
+    V, st2 = actuation.torque_control_step(c, g, st, tau_d, np.array([60.0]), np.zeros(1), dt)
     assert float(st2.integral[0]) == pytest.approx(Is[-1] + 40.0 * dt)
     # the clamp |ki I| <= integral_limit
     g2 = _gains(m, kp=0.0, ki=10.0, integral_limit=2.0, v_max=1e9)
-    st = A.init_torque_control_state(m)
+    st = actuation.init_torque_control_state(m)
     for _ in range(100):
-        _, st = A.torque_control_step(c, g2, st, tau_d, tau_hat, np.zeros(1), dt)
+        _, st = actuation.torque_control_step(c, g2, st, tau_d, tau_hat, np.zeros(1), dt)
     assert float(st.integral[0]) == pytest.approx(-0.2)
 
 
@@ -257,11 +257,11 @@ def _static_loop(c_model, c_true, gains, tau_d, thd, n_steps, dt=0.01):
 
     def step(carry, _):
         st, tau_hat = carry
-        V, st = A.torque_control_step(c_model, gains, st, tau_d, tau_hat, thd, dt)
-        tau = A.motor_torque(c_true, V, thd)  # plant: eq. 3 with the exact sign
+        V, st = actuation.torque_control_step(c_model, gains, st, tau_d, tau_hat, thd, dt)
+        tau = actuation.motor_torque(c_true, V, thd)  # plant: eq. 3 with the exact sign
         return (st, tau), tau
 
-    init = (A.init_torque_control_state(tau_d.shape[0], tau_d.dtype), jnp.zeros_like(tau_d))
+    init = (actuation.init_torque_control_state(tau_d.shape[0], tau_d.dtype), jnp.zeros_like(tau_d))
     _, taus = jax.jit(lambda: jax.lax.scan(step, init, None, length=n_steps))()
     return taus
 
@@ -275,8 +275,8 @@ def test_pi_removes_model_error_in_closed_loop():
     thd = jnp.asarray([0.4, -0.3, 0.2, -0.5])
     # feed-forward only: tau = (kt_m / kt_t) tau_d + (f_m - f_t) / kt_t, the closed form of the model error
     taus = _static_loop(model, true, _gains(m, kp=0.0, ki=0.0, k_s=1e4, v_max=1e6), tau_d, thd, 5)
-    fm = A.friction_voltage(model, thd, 1e4)
-    ft = A.friction_voltage(true, thd)
+    fm = actuation.friction_voltage(model, thd, 1e4)
+    ft = actuation.friction_voltage(true, thd)
     expected = model.kt / true.kt * tau_d + (fm - ft) / true.kt
     np.testing.assert_allclose(taus[-1], expected, rtol=1e-9)
     assert np.max(np.abs(np.asarray(expected - tau_d))) > 0.5
@@ -295,17 +295,17 @@ class _Layer(typing.NamedTuple):
 
     @staticmethod
     def create(tr, dt=0.01, gains=None, dtype=jnp.float64):
-        gains = gains if gains is not None else A.TorqueControlGains.create(tr.n, dtype=dtype)
+        gains = gains if gains is not None else actuation.TorqueControlGains.create(tr.n, dtype=dtype)
         return _Layer(tr.astype(dtype), gains.astype(dtype), jnp.asarray(dt, dtype))
 
     def init_state(self):
-        return A.init_torque_control_state(self.transmission.n, self.transmission.T.dtype)
+        return actuation.init_torque_control_state(self.transmission.n, self.transmission.T.dtype)
 
     def command(self, coeffs, state, tau_d, tau_hat, qdot):
-        return A.actuation_command(self.transmission, coeffs, self.gains, state, tau_d, tau_hat, qdot, self.dt)
+        return actuation.actuation_command(self.transmission, coeffs, self.gains, state, tau_d, tau_hat, qdot, self.dt)
 
     def plant(self, true_coeffs, voltage, qdot, k_s=None):
-        return A.plant_joint_torque(self.transmission, true_coeffs, voltage, qdot, k_s, self.gains.v_max)
+        return actuation.plant_joint_torque(self.transmission, true_coeffs, voltage, qdot, k_s, self.gains.v_max)
 
 
 def test_layer_closed_loop_through_the_coupling(tr):
@@ -314,7 +314,7 @@ def test_layer_closed_loop_through_the_coupling(tr):
     torque, the coupled torso included, to tau_d; without PI the offset is the closed form of the model
     error mapped through T^-T."""
     rng = np.random.default_rng(12)
-    true = A.perturbed_coefficients(A.nominal_coefficients(tr), jax.random.PRNGKey(2))
+    true = actuation.perturbed_coefficients(actuation.nominal_coefficients(tr), jax.random.PRNGKey(2))
     model = true.scaled(1.3)
     tau_d = jnp.asarray(rng.uniform(-0.2, 0.2, tr.n) / np.asarray(true.kt))  # within 20 % of the stall torques
     qdot = jnp.asarray(rng.choice([-1.0, 1.0], tr.n) * rng.uniform(0.1, 0.5, tr.n))
@@ -329,10 +329,10 @@ def test_layer_closed_loop_through_the_coupling(tr):
         (_, _), taus = jax.lax.scan(step, (layer.init_state(), jnp.zeros(tr.n)), None, length=n_steps)
         return taus
 
-    ff = _Layer.create(tr, gains=A.TorqueControlGains.create(tr.n, kp=0.0, ki=0.0, k_s=1e4))
+    ff = _Layer.create(tr, gains=actuation.TorqueControlGains.create(tr.n, kp=0.0, ki=0.0, k_s=1e4))
     taus = jax.jit(run, static_argnums=1)(ff, 3)
     thd = tr.motor_velocity(qdot)
-    tau_m = (model.kt * tr.motor_torque(tau_d) + A.friction_voltage(model, thd, 1e4) - A.friction_voltage(true, thd))
+    tau_m = (model.kt * tr.motor_torque(tau_d) + actuation.friction_voltage(model, thd, 1e4) - actuation.friction_voltage(true, thd))
     expected = tr.joint_torque(tau_m / true.kt)
     np.testing.assert_allclose(taus[-1], expected, rtol=1e-9, atol=1e-9)
     assert np.max(np.abs(np.asarray(expected - tau_d))) > 1.0
@@ -352,7 +352,7 @@ def test_controller_float32_vmap_and_no_retrace():
 
     def f(c, g, integ, tau_d, tau_hat, thd):
         traces.append(1)
-        return jax.vmap(lambda i, a, b, v: A.torque_control_step(c, g, A.TorqueControlState(i), a, b, v, 0.01))(
+        return jax.vmap(lambda i, a, b, v: actuation.torque_control_step(c, g, actuation.TorqueControlState(i), a, b, v, 0.01))(
             integ, tau_d, tau_hat, thd)
 
     fj = jax.jit(f)
@@ -364,7 +364,7 @@ def test_controller_float32_vmap_and_no_retrace():
     assert V32.dtype == jnp.float32 and st32.integral.dtype == jnp.float32
     np.testing.assert_allclose(V32, V64, rtol=2e-5, atol=2e-6)
     for b in range(B):
-        Vb, _ = A.torque_control_step(c, g, A.TorqueControlState(integ[b]), tau_d[b], tau_hat[b], thd[b], 0.01)
+        Vb, _ = actuation.torque_control_step(c, g, actuation.TorqueControlState(integ[b]), tau_d[b], tau_hat[b], thd[b], 0.01)
         np.testing.assert_allclose(V64[b], Vb, rtol=1e-14)
 
 
@@ -374,10 +374,10 @@ def test_controller_gradient_matches_finite_differences():
     c = random_coeffs(rng, m)
     g = _gains(m, v_max=1e6)
     tau_d, tau_hat, thd = rng.normal(size=m), rng.normal(size=m), rng.normal(size=m) * 0.05
-    st = A.TorqueControlState(jnp.asarray(rng.normal(size=m) * 0.01))
+    st = actuation.TorqueControlState(jnp.asarray(rng.normal(size=m) * 0.01))
 
     def f(x):
-        V, _ = A.torque_control_step(A.MotorCoefficients.from_array(x), g, st, tau_d, tau_hat, thd, 0.01)
+        V, _ = actuation.torque_control_step(actuation.MotorCoefficients.from_array(x), g, st, tau_d, tau_hat, thd, 0.01)
         return jnp.sum(V * jnp.arange(1.0, m + 1))
 
     x0 = np.asarray(c.to_array())
@@ -389,15 +389,15 @@ def test_controller_gradient_matches_finite_differences():
 
 def test_layer_plant_side(icub, tr):
     rng = np.random.default_rng(9)
-    true = A.perturbed_coefficients(A.nominal_coefficients(tr), jax.random.PRNGKey(1))
+    true = actuation.perturbed_coefficients(actuation.nominal_coefficients(tr), jax.random.PRNGKey(1))
     layer = _Layer.create(tr, dt=0.01)
     V = rng.uniform(-0.3, 0.3, tr.n)
     qvel = np.concatenate([rng.normal(size=6), rng.normal(size=tr.n) * 0.3])
     m = icub.mjx_model
-    act = A.mjx_plant_actuation(tr, true, k_s=None, v_max=1.0)
+    act = actuation.mjx_plant_actuation(tr, true, k_s=None, v_max=1.0)
     ctrl = jax.jit(act)(m, V, qvel)
     thd = np.asarray(tr.motor_velocity(qvel[6:]))
-    tau_m = (V - np.asarray(A.friction_voltage(true, thd))) / np.asarray(true.kt)
+    tau_m = (V - np.asarray(actuation.friction_voltage(true, thd))) / np.asarray(true.kt)
     expected = np.asarray(tr.T_inv).T @ tau_m + np.asarray(m.dof_damping)[6:] * qvel[6:]
     np.testing.assert_allclose(ctrl, expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(layer.plant(true, V, qvel[6:]), expected - np.asarray(m.dof_damping)[6:] * qvel[6:],
@@ -416,9 +416,9 @@ def test_layer_plant_side(icub, tr):
 
 
 def test_stable_plant_k_s_meets_its_bound(icub, tr):
-    c = A.nominal_coefficients(tr)
+    c = actuation.nominal_coefficients(tr)
     dt, alpha = 0.001, 0.5
-    ks = A.stable_plant_k_s(icub.mj_model, tr, c, dt, alpha=alpha, k_s_max=1e9, k_s_min=0.0)
+    ks = actuation.stable_plant_k_s(icub.mj_model, tr, c, dt, alpha=alpha, k_s_max=1e9, k_s_min=0.0)
     m = icub.mj_model
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
@@ -447,57 +447,57 @@ def test_parameter_file_round_trip_and_errors(tmp_path, tr):
     knee = tr.motor_index("l_knee")
     x[knee, 2] = x[knee, 4] = np.nan
     why = {"l_knee": {"kvn": "never moves negative", "kcn": "never moves negative"}}
-    p = A.save_motor_parameters(tmp_path / "p.json", "iCubGazeboV2_5", tr, x, unidentified=why, transmission=tr)
+    p = actuation.save_motor_parameters(tmp_path / "p.json", "iCubGazeboV2_5", tr, x, unidentified=why, transmission=tr)
     doc = json.loads(p.read_text())
-    assert doc["robot"] == "iCubGazeboV2_5" and doc["format_version"] == A.FORMAT_VERSION
+    assert doc["robot"] == "iCubGazeboV2_5" and doc["format_version"] == actuation.FORMAT_VERSION
     assert doc["motors"]["l_knee"]["kvn"] is None and doc["motors"]["l_knee"]["unidentified"]["kcn"]
     assert doc["transmission"]["torso"]["motors"] == ["0B4M0", "0B3M0", "0B3M1"]
     # unidentified, no fallback: the stored reason, not an invented value
-    with pytest.raises(A.UnidentifiedCoefficientError, match="l_knee.*kvn.*never moves negative"):
-        A.load_motor_parameters(p, "iCubGazeboV2_5", tr)
-    fb = A.nominal_coefficients(tr)
-    got, report = A.load_motor_parameters(p, "iCubGazeboV2_5", tr, fallback=fb, return_report=True)
+    with pytest.raises(actuation.UnidentifiedCoefficientError, match="l_knee.*kvn.*never moves negative"):
+        actuation.load_motor_parameters(p, "iCubGazeboV2_5", tr)
+    fb = actuation.nominal_coefficients(tr)
+    got, report = actuation.load_motor_parameters(p, "iCubGazeboV2_5", tr, fallback=fb, return_report=True)
     assert report == {"l_knee": ["kvn", "kcn"]}
     expected = np.where(np.isnan(x), np.asarray(fb.to_array()), x)
     np.testing.assert_array_equal(np.asarray(got.to_array()), expected)
     # another robot
-    with pytest.raises(A.RobotMismatchError, match="'iCubGazeboV2_5', not 'iCubGenova04'"):
-        A.load_motor_parameters(p, "iCubGenova04", tr, fallback=fb)
+    with pytest.raises(actuation.RobotMismatchError, match="'iCubGazeboV2_5', not 'iCubGenova04'"):
+        actuation.load_motor_parameters(p, "iCubGenova04", tr, fallback=fb)
     # missing motors are listed
     sub = ["r_knee", "l_knee"]
-    p2 = A.save_motor_parameters(tmp_path / "sub.json", "iCubGazeboV2_5", sub, x[[tr.motor_index(s) for s in sub]],
+    p2 = actuation.save_motor_parameters(tmp_path / "sub.json", "iCubGazeboV2_5", sub, x[[tr.motor_index(s) for s in sub]],
                                  unidentified={"l_knee": why["l_knee"]})
-    with pytest.raises(A.MissingMotorsError, match="0B4M0") as e:
-        A.load_motor_parameters(p2, "iCubGazeboV2_5", tr)
+    with pytest.raises(actuation.MissingMotorsError, match="0B4M0") as e:
+        actuation.load_motor_parameters(p2, "iCubGazeboV2_5", tr)
     assert len(e.value.missing) == tr.n - 2 and "r_knee" not in e.value.missing
     # another voltage unit, format, version, JSON
-    with pytest.raises(A.ParameterFileError, match="voltage unit 'pwm_duty'.*'volt'"):
-        A.load_motor_parameters(p, "iCubGazeboV2_5", tr, fallback=fb, voltage_unit="volt")
-    bad = dict(doc, format_version=A.FORMAT_VERSION + 1)
+    with pytest.raises(actuation.ParameterFileError, match="voltage unit 'pwm_duty'.*'volt'"):
+        actuation.load_motor_parameters(p, "iCubGazeboV2_5", tr, fallback=fb, voltage_unit="volt")
+    bad = dict(doc, format_version=actuation.FORMAT_VERSION + 1)
     (tmp_path / "v.json").write_text(json.dumps(bad))
-    with pytest.raises(A.ParameterFileError, match="newer"):
-        A.read_motor_parameters(tmp_path / "v.json")
+    with pytest.raises(actuation.ParameterFileError, match="newer"):
+        actuation.read_motor_parameters(tmp_path / "v.json")
     (tmp_path / "j.json").write_text("{not json")
-    with pytest.raises(A.ParameterFileError, match="not valid JSON"):
-        A.read_motor_parameters(tmp_path / "j.json")
-    with pytest.raises(A.ParameterFileError, match="not found"):
-        A.read_motor_parameters(tmp_path / "none.json")
+    with pytest.raises(actuation.ParameterFileError, match="not valid JSON"):
+        actuation.read_motor_parameters(tmp_path / "j.json")
+    with pytest.raises(actuation.ParameterFileError, match="not found"):
+        actuation.read_motor_parameters(tmp_path / "none.json")
     neg = json.loads(p.read_text())
     neg["motors"]["r_knee"]["kt"] = -1.0
     (tmp_path / "n.json").write_text(json.dumps(neg))
-    with pytest.raises(A.ParameterFileError, match="r_knee.*kt"):
-        A.read_motor_parameters(tmp_path / "n.json")
+    with pytest.raises(actuation.ParameterFileError, match="r_knee.*kt"):
+        actuation.read_motor_parameters(tmp_path / "n.json")
 
 
 def test_failed_save_keeps_existing_file(tmp_path, tr):
     rng = np.random.default_rng(11)
     c = random_coeffs(rng, tr.n)
-    p = A.save_motor_parameters(tmp_path / "p.json", "iCubGazeboV2_5", tr, c)
+    p = actuation.save_motor_parameters(tmp_path / "p.json", "iCubGazeboV2_5", tr, c)
     before = p.read_text()
     x = np.asarray(c.to_array()).copy()
     x[0, 1] = np.nan  # NaN without a reason
-    with pytest.raises(A.ParameterFileError, match=f"{tr.motor_names[0]}.*kvp"):
-        A.save_motor_parameters(p, "iCubGazeboV2_5", tr, x)
+    with pytest.raises(actuation.ParameterFileError, match=f"{tr.motor_names[0]}.*kvp"):
+        actuation.save_motor_parameters(p, "iCubGazeboV2_5", tr, x)
     assert p.read_text() == before
     assert [f.name for f in tmp_path.iterdir()] == ["p.json"]
-    np.testing.assert_array_equal(A.load_motor_parameters(p, "iCubGazeboV2_5", tr).to_array(), c.to_array())
+    np.testing.assert_array_equal(actuation.load_motor_parameters(p, "iCubGazeboV2_5", tr).to_array(), c.to_array())

@@ -208,15 +208,15 @@ def test_parser_float64_only_jobs_offer_only_float64():
 def test_run_summary_usage_instead_of_the_metrics_json():
     """The closed-loop jobs print a few headline metrics, not the experiment's JSON dump (the
     examples' own output: test_closed_loop_examples_write_their_folder)."""
-    from wbc_jax_cli import run as R
+    from wbc_jax_cli import run
 
-    lines = R.summary_lines({"com_rms_error_m": [1e-4, 2e-3, 3e-5], "min_cop_margin_m": 0.0123, "fell": False,
+    lines = run.summary_lines({"com_rms_error_m": [1e-4, 2e-3, 3e-5], "min_cop_margin_m": 0.0123, "fell": False,
                              "tsid_ok_fraction": 1.0, "torque_estimation_rms_Nm": None, "duration_s": 1.05,
                              "batch": 1, "sim_seconds_per_wall_second": 0.5, "compile_s": 12.0, "other": 1})
     assert [ln.split("  ")[0] for ln in lines] == ["CoM error RMS", "min CoP margin", "fell", "TSID ok",
                                                    "simulated"]
     assert "y 2 mm" in lines[0] and "12.3 mm" in lines[1] and lines[2].endswith("no")
-    four = R.summary_lines({"fsm_states_visited": [1, 2, 5], "arm_force_rel_error": None})
+    four = run.summary_lines({"fsm_states_visited": [1, 2, 5], "arm_force_rel_error": None})
     assert four[0].endswith("S1 -> S2 -> S5") and "not measured" in four[1]
 
 
@@ -252,7 +252,7 @@ def test_identify_examples():
     code, argvs, log = job("identify")
     assert code == 0 and log.count("EXIT 0") == 4, log[-3000:]
     import wbc_jax
-    from wbc_jax.robot import parameter_file as PF
+    from wbc_jax.robot import parameter_file
 
     argv = argvs[1]
     params = Path(argv[argv.index("--out") + 1])
@@ -261,7 +261,7 @@ def test_identify_examples():
     robot = wbc_jax.load_robot("iCubGazeboV2_5", parameters=params)
     truth = json.loads((params.parent / "data_truth.json").read_text())
     cad, true = np.asarray(truth["cad_inertial_params"]), np.asarray(truth["true_inertial_params"])
-    pi = PF.load_inertial_parameters(params, robot)
+    pi = parameter_file.load_inertial_parameters(params, robot)
     assert np.asarray(robot.inertial_params) == pytest.approx(pi)
     assert not np.allclose(pi, cad) and not np.allclose(pi, true)  # the fit moved away from CAD
     # ... and explains the data down to its noise (0.5 N, 0.02 N m): the residuals are the noise

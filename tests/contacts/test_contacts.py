@@ -17,7 +17,7 @@ import pytest
 from jax.test_util import check_grads
 
 from tests.conftest import assert_rel
-from wbc_jax import contacts as C
+from wbc_jax import contacts
 from wbc_jax.errors import ModelError, ShapeError, UnknownNameError
 
 
@@ -91,7 +91,7 @@ def random_rotation(rng):
 
 
 def random_convex_polygon(rng, n_points=12, scale=0.1):
-    return C.convex_hull(scale * rng.normal(size=(n_points, 2)))
+    return contacts.convex_hull(scale * rng.normal(size=(n_points, 2)))
 
 
 SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
@@ -111,11 +111,11 @@ def all_finite(tree):
 # surfaces: constructors, validation, pytree, the iCub soles
 # ----------------------------------------------------------------------------------------
 def test_rectangle_vertices_dtype_and_pose():
-    s = C.rectangle(0.2, 0.1, centre=(0.03, -0.01), mu=0.7)
+    s = contacts.rectangle(0.2, 0.1, centre=(0.03, -0.01), mu=0.7)
     assert s.kind == "rectangle" and s.n_vertices == 4
     assert_rel(s.vertices, np.array([[-0.07, -0.06], [0.13, -0.06], [0.13, 0.04], [-0.07, 0.04]]), 1e-14)
     assert s.vertices.dtype == jnp.float64 and float(s.mu) == pytest.approx(0.7)
-    s32 = C.rectangle(0.2, 0.1, dtype=jnp.float32)
+    s32 = contacts.rectangle(0.2, 0.1, dtype=jnp.float32)
     assert s32.vertices.dtype == jnp.float32 and s32.rotation.dtype == jnp.float32
     R, o = random_rotation(np.random.default_rng(0)), np.array([0.1, -0.2, 0.3])
     sw = s.at(R, o)
@@ -136,45 +136,45 @@ def test_rectangle_vertices_dtype_and_pose():
 ])
 def test_polygon_validation_errors(vertices, exc, words):
     with pytest.raises(exc, match=re.escape(words)):
-        C.polygon_surface(vertices)
+        contacts.polygon_surface(vertices)
 
 
 def test_constructor_errors():
     with pytest.raises(ModelError, match="length and width"):
-        C.rectangle(-0.1, 0.05)
+        contacts.rectangle(-0.1, 0.05)
     with pytest.raises(ShapeError, match="centre"):
-        C.rectangle(0.1, 0.05, centre=(0, 0, 0))
+        contacts.rectangle(0.1, 0.05, centre=(0, 0, 0))
     with pytest.raises(ModelError, match="rotation"):
-        C.rectangle(0.1, 0.05, rotation=2 * np.eye(3))
+        contacts.rectangle(0.1, 0.05, rotation=2 * np.eye(3))
     with pytest.raises(ShapeError, match="rotation"):
-        C.rectangle(0.1, 0.05, rotation=np.eye(2))
+        contacts.rectangle(0.1, 0.05, rotation=np.eye(2))
     with pytest.raises(ShapeError, match="origin"):
-        C.rectangle(0.1, 0.05).at(np.eye(3), np.zeros(2))
+        contacts.rectangle(0.1, 0.05).at(np.eye(3), np.zeros(2))
     with pytest.raises(ModelError, match="friction"):
-        C.rectangle(0.1, 0.05, mu=-0.1)
+        contacts.rectangle(0.1, 0.05, mu=-0.1)
     with pytest.raises(ModelError, match="non-zero"):
-        C.point_contact([0, 0, 0], [0, 0, 0])
+        contacts.point_contact([0, 0, 0], [0, 0, 0])
     with pytest.raises(ShapeError, match="n_facets"):
-        C.friction_pyramid(0.5, 2)
+        contacts.friction_pyramid(0.5, 2)
     with pytest.raises(ModelError, match="rectangular"):
-        C.surface_wrench_cone(C.polygon_surface([[0, 0], [1, 0], [0, 1]]))
+        contacts.surface_wrench_cone(contacts.polygon_surface([[0, 0], [1, 0], [0, 1]]))
     with pytest.raises(ModelError, match="collinear"):
-        C.convex_hull([[0, 0], [1, 1], [2, 2]])
+        contacts.convex_hull([[0, 0], [1, 1], [2, 2]])
     with pytest.raises(ShapeError, match="concrete"):
-        jax.jit(lambda v: C.polygon_surface(v).mu)(jnp.eye(3)[:, :2])
+        jax.jit(lambda v: contacts.polygon_surface(v).mu)(jnp.eye(3)[:, :2])
 
 
 @pytest.mark.parametrize("call, words", [
-    (lambda: C.cop(jnp.zeros(5)), "wrench must have shape (6,)"),
-    (lambda: jax.jit(C.zmp)(jnp.zeros((2, 6))), "wrench must have shape (6,)"),
-    (lambda: C.polygon_signed_distance(SQUARE, jnp.zeros(3)), "point must have shape (2,)"),
-    (lambda: C.polygon_signed_distance(jnp.zeros((4, 3)), jnp.zeros(2)), "vertices must have shape (n, 2)"),
-    (lambda: C.chebyshev_centre(SQUARE[:2]), "at least 3"),
-    (lambda: C.global_cop(jnp.zeros((2, 6)), jnp.zeros((3, 3)), jnp.zeros(3), jnp.ones(3)), "points_W"),
-    (lambda: C.wrench_world_to_surface(C.rectangle(0.2, 0.1), jnp.zeros(3)), "wrench_W"),
-    (lambda: C.friction_cone_margin(jnp.zeros(2), 0.5), "force must have shape (3,)"),
-    (lambda: C.rectangle_wrench_cone(0.2, 0.1, 0.5, centre=(0, 0, 0)), "centre"),
-    (lambda: C.point_contact_is_stable(C.point_contact(np.zeros(3), [0, 0, 1.0]), jnp.zeros(6)), "force_W"),
+    (lambda: contacts.cop(jnp.zeros(5)), "wrench must have shape (6,)"),
+    (lambda: jax.jit(contacts.zmp)(jnp.zeros((2, 6))), "wrench must have shape (6,)"),
+    (lambda: contacts.polygon_signed_distance(SQUARE, jnp.zeros(3)), "point must have shape (2,)"),
+    (lambda: contacts.polygon_signed_distance(jnp.zeros((4, 3)), jnp.zeros(2)), "vertices must have shape (n, 2)"),
+    (lambda: contacts.chebyshev_centre(SQUARE[:2]), "at least 3"),
+    (lambda: contacts.global_cop(jnp.zeros((2, 6)), jnp.zeros((3, 3)), jnp.zeros(3), jnp.ones(3)), "points_W"),
+    (lambda: contacts.wrench_world_to_surface(contacts.rectangle(0.2, 0.1), jnp.zeros(3)), "wrench_W"),
+    (lambda: contacts.friction_cone_margin(jnp.zeros(2), 0.5), "force must have shape (3,)"),
+    (lambda: contacts.rectangle_wrench_cone(0.2, 0.1, 0.5, centre=(0, 0, 0)), "centre"),
+    (lambda: contacts.point_contact_is_stable(contacts.point_contact(np.zeros(3), [0, 0, 1.0]), jnp.zeros(6)), "force_W"),
 ])
 def test_wrong_shapes_raise_shape_error(call, words):
     with pytest.raises(ShapeError, match=re.escape(words)):
@@ -183,15 +183,15 @@ def test_wrong_shapes_raise_shape_error(call, words):
 
 def test_surface_is_a_pytree_that_stacks_and_vmaps():
     rng = np.random.default_rng(1)
-    surfs = [C.rectangle(0.2, 0.1, mu=0.5 + 0.1 * i).at(random_rotation(rng), rng.normal(size=3)) for i in range(3)]
+    surfs = [contacts.rectangle(0.2, 0.1, mu=0.5 + 0.1 * i).at(random_rotation(rng), rng.normal(size=3)) for i in range(3)]
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *surfs)
     assert stacked.kind == "rectangle" and stacked.vertices.shape == (3, 4, 2)
     leaves, treedef = jax.tree_util.tree_flatten(surfs[0])
     assert len(leaves) == 4 and jax.tree_util.tree_unflatten(treedef, leaves).kind == "rectangle"
     w = rng.normal(size=(3, 6)) + np.array([0, 0, 5, 0, 0, 0])
-    out = jax.jit(jax.vmap(C.contact_is_stable))(stacked, w)
+    out = jax.jit(jax.vmap(contacts.contact_is_stable))(stacked, w)
     for i in range(3):
-        ref = C.contact_is_stable(surfs[i], w[i])
+        ref = contacts.contact_is_stable(surfs[i], w[i])
         assert bool(out.stable[i]) == bool(ref.stable)
         assert_rel(out.cop_margin[i], ref.cop_margin, 1e-12)
         assert_rel(out.friction_margin[i], ref.friction_margin, 1e-12)
@@ -202,21 +202,21 @@ def test_no_retracing_under_jit_vmap():
 
     def f(surface, w):
         traces.append(1)
-        return C.contact_is_stable(surface, w).cop_margin
+        return contacts.contact_is_stable(surface, w).cop_margin
 
     g = jax.jit(jax.vmap(f, in_axes=(None, 0)))
-    s = C.rectangle(0.2, 0.1)
+    s = contacts.rectangle(0.2, 0.1)
     rng = np.random.default_rng(2)
     for _ in range(3):
         g(s, jnp.asarray(rng.normal(size=(8, 6))))
-    g(C.rectangle(0.3, 0.1, mu=0.2), jnp.asarray(rng.normal(size=(8, 6))))  # same structure
+    g(contacts.rectangle(0.3, 0.1, mu=0.2), jnp.asarray(rng.normal(size=(8, 6))))  # same structure
     assert len(traces) == 1
 
 
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_sole_surface_matches_mujoco_world_geometry(icub, side):
     m = icub.mj_model
-    s = C.sole_surface(icub, side)
+    s = contacts.sole_surface(icub, side)
     assert s.kind == "rectangle"
     g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{side[0]}_sole_box")
     st = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side[0]}_sole_contact")
@@ -246,7 +246,7 @@ def test_sole_surface_matches_mujoco_world_geometry(icub, side):
 
 def test_sole_surface_unknown_side(icub):
     with pytest.raises(UnknownNameError, match="sole side"):
-        C.sole_surface(icub, "middle")
+        contacts.sole_surface(icub, "middle")
 
 
 # ----------------------------------------------------------------------------------------
@@ -259,16 +259,16 @@ def test_cop_of_a_force_at_a_known_point():
         vertical = force_at(p, np.array([0, 0, rng.uniform(1, 100)]))
         slanted = force_at(p, np.array([*rng.normal(size=2), rng.uniform(1, 100)]))
         for w in (vertical, slanted):  # tangential forces at the plane do not move the CoP
-            point, ok = C.cop(w)
+            point, ok = contacts.cop(w)
             assert bool(ok)
             assert_rel(point, p[:2], 1e-12)
-            assert bool(C.cop_exists(w))
+            assert bool(contacts.cop_exists(w))
         R, o = random_rotation(rng), rng.normal(size=3)
-        s = C.rectangle(0.2, 0.1).at(R, o)
+        s = contacts.rectangle(0.2, 0.1).at(R, o)
         # the same force in world axes, torque about the world origin
         f_W = R @ slanted[:3]
         p_W = o + R @ p
-        pw, ok = C.cop_world(s, force_at(p_W, f_W), reference_point_W=np.zeros(3))
+        pw, ok = contacts.cop_world(s, force_at(p_W, f_W), reference_point_W=np.zeros(3))
         assert bool(ok)
         assert_rel(pw, p_W, 1e-12)
 
@@ -277,7 +277,7 @@ def test_cop_is_the_pressure_weighted_mean_and_the_zmp():
     """Eq. A8-A9: for a pressure field on the surface the ZMP (= CoP) is its barycentre,
     inside the convex hull; shear forces at the contact points do not change it."""
     rng = np.random.default_rng(5)
-    s = C.rectangle(0.2, 0.1, centre=(0.03, 0.0))
+    s = contacts.rectangle(0.2, 0.1, centre=(0.03, 0.0))
     lo, hi = np.asarray(s.vertices).min(0), np.asarray(s.vertices).max(0)
     pts = rng.uniform(lo, hi, size=(50, 2))
     pressure = rng.exponential(size=50)
@@ -286,14 +286,14 @@ def test_cop_is_the_pressure_weighted_mean_and_the_zmp():
     for p, pz, sh in zip(pts, pressure, shear):
         w += force_at(np.array([*p, 0.0]), np.array([*sh, pz]))
     bary = pressure @ pts / pressure.sum()
-    c, ok = C.cop(w)
-    z, zok = C.zmp(w)
+    c, ok = contacts.cop(w)
+    z, zok = contacts.zmp(w)
     assert bool(ok) and bool(zok)
     assert_rel(c, bary, 1e-12)
     assert_rel(z, c, 0)
-    assert float(C.polygon_signed_distance(s.vertices, c)) > 0
+    assert float(contacts.polygon_signed_distance(s.vertices, c)) > 0
     # a pulling wrench has a ZMP but no CoP of a unilateral contact
-    assert bool(C.zmp(-w)[1]) and not bool(C.cop(-w)[1])
+    assert bool(contacts.zmp(-w)[1]) and not bool(contacts.cop(-w)[1])
 
 
 def test_cop_existence_and_poinsot_intersection():
@@ -301,34 +301,34 @@ def test_cop_existence_and_poinsot_intersection():
     rng = np.random.default_rng(6)
     p = np.array([0.02, -0.01, 0.0])
     w = force_at(p, np.array([0.3, -0.2, 20.0]))
-    assert bool(C.cop_exists(w))
-    axis = C.poinsot_axis(w)
+    assert bool(contacts.cop_exists(w))
+    axis = contacts.poinsot_axis(w)
     lam = -axis.point[2] / axis.direction[2]  # where the axis meets z = 0
     assert_rel(axis.point + lam * axis.direction, p, 1e-12)
-    assert_rel(C.cop(w)[0], p[:2], 1e-12)
+    assert_rel(contacts.cop(w)[0], p[:2], 1e-12)
     # a normal torque (yaw friction) makes f and mu non-orthogonal: no CoP in the strict sense
     w_yaw = w + np.array([0, 0, 0, 0, 0, 0.5])
-    assert not bool(C.cop_exists(w_yaw))
-    assert_rel(C.cop(w_yaw)[0], p[:2], 1e-12)  # the ZMP is unchanged
-    assert not bool(C.cop_exists(np.array([0, 0, 0, 1.0, 0, 0])))  # pure couple
+    assert not bool(contacts.cop_exists(w_yaw))
+    assert_rel(contacts.cop(w_yaw)[0], p[:2], 1e-12)  # the ZMP is unchanged
+    assert not bool(contacts.cop_exists(np.array([0, 0, 0, 1.0, 0, 0])))  # pure couple
     for _ in range(5):
         f, n = rng.normal(size=3), rng.normal(size=3)
         mu_orth = np.cross(f, n)
-        assert bool(C.cop_exists(np.concatenate([f, mu_orth])))
-        assert not bool(C.cop_exists(np.concatenate([f, mu_orth + 0.1 * f])))
+        assert bool(contacts.cop_exists(np.concatenate([f, mu_orth])))
+        assert not bool(contacts.cop_exists(np.concatenate([f, mu_orth + 0.1 * f])))
 
 
 def test_poinsot_axis_of_a_pure_force():
     rng = np.random.default_rng(7)
     for _ in range(5):
         f, p = rng.normal(size=3), rng.normal(size=3)
-        axis = C.poinsot_axis(force_at(p, f))
+        axis = contacts.poinsot_axis(force_at(p, f))
         u = f / np.linalg.norm(f)
         assert bool(axis.valid)
         assert_rel(axis.point, p - np.dot(p, u) * u, 1e-12)  # foot of the perpendicular
         assert_rel(axis.direction, u, 1e-12)
         assert_rel(axis.lambda_f, np.linalg.norm(f), 1e-12)
-        assert abs(float(axis.lambda_mu)) < 1e-12 and float(C.minimum_torque(force_at(p, f))) < 1e-12
+        assert abs(float(axis.lambda_mu)) < 1e-12 and float(contacts.minimum_torque(force_at(p, f))) < 1e-12
 
 
 def test_poinsot_axis_is_the_locus_of_minimum_torque():
@@ -337,16 +337,16 @@ def test_poinsot_axis_is_the_locus_of_minimum_torque():
     for _ in range(5):
         w = rng.normal(size=6)
         f = w[:3]
-        axis = C.poinsot_axis(w)
+        axis = contacts.poinsot_axis(w)
         for lam in (-1.0, 0.0, 2.5):
             q = np.asarray(axis.point + lam * axis.direction)
-            tau_q = np.asarray(C.shift_wrench(w, q))[3:]
+            tau_q = np.asarray(contacts.shift_wrench(w, q))[3:]
             assert_rel(np.cross(tau_q, f), np.zeros(3), 1e-12, atol_scale=1.0)
             assert_rel(np.linalg.norm(tau_q), abs(np.dot(f, w[3:])) / np.linalg.norm(f), 1e-12)
             assert_rel(tau_q, axis.lambda_mu * axis.direction, 1e-12)
-        tmin = float(C.minimum_torque(w))
+        tmin = float(contacts.minimum_torque(w))
         for _ in range(10):
-            tau = np.asarray(C.shift_wrench(w, rng.normal(size=3)))[3:]
+            tau = np.asarray(contacts.shift_wrench(w, rng.normal(size=3)))[3:]
             assert np.linalg.norm(tau) >= tmin - 1e-12
 
 
@@ -354,13 +354,13 @@ def test_zmp_on_plane_equals_surface_cop():
     rng = np.random.default_rng(9)
     for _ in range(5):
         R, o = random_rotation(rng), rng.normal(size=3)
-        s = C.rectangle(0.2, 0.1).at(R, o)
+        s = contacts.rectangle(0.2, 0.1).at(R, o)
         w_W = rng.normal(size=6) + np.concatenate([5 * R[:, 2], np.zeros(3)])
-        p_cop, ok = C.cop_world(s, w_W)
-        p_zmp, zok = C.zmp_on_plane(w_W, o, 3.0 * R[:, 2])  # any normal length
+        p_cop, ok = contacts.cop_world(s, w_W)
+        p_zmp, zok = contacts.zmp_on_plane(w_W, o, 3.0 * R[:, 2])  # any normal length
         assert bool(ok) and bool(zok)
         assert_rel(p_zmp, p_cop, 1e-12)
-        tau = np.asarray(C.shift_wrench(w_W, np.asarray(p_zmp) - o))[3:]  # torque at the ZMP
+        tau = np.asarray(contacts.shift_wrench(w_W, np.asarray(p_zmp) - o))[3:]  # torque at the ZMP
         assert_rel(np.cross(tau, R[:, 2]), np.zeros(3), 1e-12, atol_scale=1.0)  # normal only
         assert abs(np.dot(np.asarray(p_zmp) - o, R[:, 2])) < 1e-12
 
@@ -370,15 +370,15 @@ def test_zmp_on_plane_equals_surface_cop():
 # ----------------------------------------------------------------------------------------
 def test_fri_equals_cop_for_a_static_balanced_body():
     rng = np.random.default_rng(10)
-    s = C.rectangle(0.2, 0.1).at(random_rotation(rng), rng.normal(size=3))
+    s = contacts.rectangle(0.2, 0.1).at(random_rotation(rng), rng.normal(size=3))
     for _ in range(5):
         w_c = force_at(np.array([*rng.uniform(-0.05, 0.05, 2), 0]), np.array([*rng.normal(size=2), 30.0]))
         w_0 = -w_c  # static body: w_c + w_0 = 0 (section 2.2.1)
-        assert_rel(C.fri(w_0)[0], C.cop(w_c)[0], 1e-12)
-        assert bool(C.fri(w_0)[1])
-        w0_W = np.asarray(C.wrench_surface_to_world(s, w_0))
-        assert_rel(C.fri_world(s, w0_W)[0], s.point_to_world(C.cop(w_c)[0]), 1e-12)
-    assert not bool(C.fri(np.array([0, 0, 10.0, 0, 0, 0]))[1])  # body pulled off the plane
+        assert_rel(contacts.fri(w_0)[0], contacts.cop(w_c)[0], 1e-12)
+        assert bool(contacts.fri(w_0)[1])
+        w0_W = np.asarray(contacts.wrench_surface_to_world(s, w_0))
+        assert_rel(contacts.fri_world(s, w0_W)[0], s.point_to_world(contacts.cop(w_c)[0]), 1e-12)
+    assert not bool(contacts.fri(np.array([0, 0, 10.0, 0, 0, 0]))[1])  # body pulled off the plane
 
 
 def test_appendix_b_counterexample_global_cop_vs_local_fri():
@@ -387,20 +387,20 @@ def test_appendix_b_counterexample_global_cop_vs_local_fri():
     mass, g, l = 30.0, 9.81, 0.2
     h = l / 2
     tau_star = mass * g * l / 6
-    feet = [C.rectangle(2 * h, 0.1, mu=2.0, origin=[x, 0, 0]) for x in (+l, -l)]  # right, left
-    hull = C.convex_hull(np.concatenate([np.asarray(f.vertices) + np.asarray(f.origin)[:2] for f in feet]))
+    feet = [contacts.rectangle(2 * h, 0.1, mu=2.0, origin=[x, 0, 0]) for x in (+l, -l)]  # right, left
+    hull = contacts.convex_hull(np.concatenate([np.asarray(f.vertices) + np.asarray(f.origin)[:2] for f in feet]))
     for tau in (0.5 * tau_star, 0.99 * tau_star, 1.01 * tau_star, 2 * tau_star):
         # planar (x, up) -> 3D (x, z); a planar torque about the out-of-plane axis is -tau_y
         w_r = np.array([tau / l, 0, mass * g / 2, 0, tau * (1 + h / l), 0])  # (A10)
         w_l = np.array([-tau / l, 0, mass * g / 2, 0, -tau * (1 + h / l), 0])
-        fri_r, fri_l = C.fri(-w_r)[0], C.fri(-w_l)[0]
+        fri_r, fri_l = contacts.fri(-w_r)[0], contacts.fri(-w_l)[0]
         assert_rel(fri_r[0], -tau * (h + l) / (mass * l * g / 2), 1e-12)
         assert_rel(fri_l[0], +tau * (h + l) / (mass * l * g / 2), 1e-12)
-        gcop, ok = C.global_cop(np.stack([w_r, w_l]), np.array([[l, 0, 0], [-l, 0, 0]]), np.zeros(3), [0, 0, 1])
+        gcop, ok = contacts.global_cop(np.stack([w_r, w_l]), np.array([[l, 0, 0], [-l, 0, 0]]), np.zeros(3), [0, 0, 1])
         assert bool(ok)
         assert_rel(gcop, np.zeros(3), 1e-12, atol_scale=1e-9)
-        assert float(C.polygon_signed_distance(hull, gcop[:2])) > 0  # GCoP always "stable"
-        stable = [bool(C.contact_is_stable(f, w).stable) for f, w in zip(feet, (w_r, w_l))]
+        assert float(contacts.polygon_signed_distance(hull, gcop[:2])) > 0  # GCoP always "stable"
+        stable = [bool(contacts.contact_is_stable(f, w).stable) for f, w in zip(feet, (w_r, w_l))]
         assert stable == [tau <= tau_star] * 2
 
 
@@ -408,18 +408,18 @@ def test_global_cop_of_rotated_coplanar_surfaces():
     rng = np.random.default_rng(11)
     R, o = random_rotation(rng), rng.normal(size=3)
     yaw = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
-    surfs = [C.rectangle(0.2, 0.1).at(R, o), C.rectangle(0.2, 0.1).at(R @ yaw, o + R @ np.array([0.1, 0.3, 0]))]
+    surfs = [contacts.rectangle(0.2, 0.1).at(R, o), contacts.rectangle(0.2, 0.1).at(R @ yaw, o + R @ np.array([0.1, 0.3, 0]))]
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *surfs)
     w = np.stack([force_at(np.array([0.01, 0.02, 0]), np.array([1, 2, 40.0])),
                   force_at(np.array([-0.03, 0.01, 0]), np.array([-1, 0.5, 20.0]))])
-    p, ok = C.global_cop_surfaces(stacked, w)
+    p, ok = contacts.global_cop_surfaces(stacked, w)
     assert bool(ok)
     # independent: the pressure barycentre of the two (pure-force) contacts in world coordinates
-    cops = [np.asarray(s.point_to_world(C.cop(wi)[0])) for s, wi in zip(surfs, w)]
+    cops = [np.asarray(s.point_to_world(contacts.cop(wi)[0])) for s, wi in zip(surfs, w)]
     fz = np.array([40.0, 20.0])
     assert_rel(p, (fz[0] * cops[0] + fz[1] * cops[1]) / fz.sum(), 1e-12)
     # with a single loaded contact the global CoP is that contact's CoP
-    p1, _ = C.global_cop_surfaces(stacked, np.stack([w[0], np.zeros(6)]))
+    p1, _ = contacts.global_cop_surfaces(stacked, np.stack([w[0], np.zeros(6)]))
     assert_rel(p1, cops[0], 1e-12)
 
 
@@ -431,14 +431,14 @@ def test_global_cop_of_rotated_coplanar_surfaces():
     ((2.0, 0.0), -1.0), ((0.3, -3.0), -2.0), ((2.0, 3.0), -np.sqrt(5.0)), ((-4.0, -5.0), -5.0),
 ])
 def test_signed_distance_of_a_square_is_exact(point, expected):
-    d = C.polygon_signed_distance(SQUARE, jnp.array(point))
+    d = contacts.polygon_signed_distance(SQUARE, jnp.array(point))
     assert float(d) == pytest.approx(expected, abs=1e-15)
-    assert bool(C.point_in_polygon(SQUARE, jnp.array(point))) == (expected >= 0)
+    assert bool(contacts.point_in_polygon(SQUARE, jnp.array(point))) == (expected >= 0)
 
 
 def test_signed_distance_random_polygons_against_numpy():
     rng = np.random.default_rng(12)
-    f = jax.jit(jax.vmap(C.polygon_signed_distance, in_axes=(None, 0)))
+    f = jax.jit(jax.vmap(contacts.polygon_signed_distance, in_axes=(None, 0)))
     for _ in range(4):
         poly = random_convex_polygon(rng)
         pts = 0.2 * rng.normal(size=(200, 2))
@@ -452,8 +452,8 @@ def test_signed_distance_random_polygons_against_numpy():
 def test_chebyshev_centre_of_rectangles_is_exact():
     for L, W, c in [(0.2, 0.1, (0.0, 0.0)), (0.1, 0.3, (0.03, -0.02)), (1.0, 1.0, (5.0, 2.0)),
                     (0.195, 0.0949551, (0.0315, 0.00399))]:
-        s = C.rectangle(L, W, centre=c)
-        centre, radius = C.chebyshev_centre(s.vertices)
+        s = contacts.rectangle(L, W, centre=c)
+        centre, radius = contacts.chebyshev_centre(s.vertices)
         assert_rel(centre, np.array(c), 1e-13, atol_scale=1e-3)
         assert_rel(radius, min(L, W) / 2, 1e-13)
 
@@ -462,7 +462,7 @@ def test_chebyshev_centre_triangle_hexagon_random():
     A, B, Cv = np.array([0.0, 0.0]), np.array([3.0, 0.0]), np.array([0.5, 2.0])
     a, b, c = np.linalg.norm(B - Cv), np.linalg.norm(Cv - A), np.linalg.norm(A - B)
     area = 0.5 * abs((B - A)[0] * (Cv - A)[1] - (B - A)[1] * (Cv - A)[0])
-    cheb = jax.jit(C.chebyshev_centre)
+    cheb = jax.jit(contacts.chebyshev_centre)
     centre, radius = cheb(np.stack([A, B, Cv]))
     assert_rel(centre, (a * A + b * B + c * Cv) / (a + b + c), 1e-13)  # incentre
     assert_rel(radius, area / (0.5 * (a + b + c)), 1e-13)
@@ -476,9 +476,9 @@ def test_chebyshev_centre_triangle_hexagon_random():
         angles = np.sort(rng.uniform(0, 2 * np.pi, 8))
         a = rng.uniform(0, np.pi)
         affine = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.diag(rng.uniform(0.05, 0.2, 2))
-        poly = C.validate_convex_polygon(np.stack([np.cos(angles), np.sin(angles)], 1) @ affine.T + rng.normal(size=2))
+        poly = contacts.validate_convex_polygon(np.stack([np.cos(angles), np.sin(angles)], 1) @ affine.T + rng.normal(size=2))
         centre, radius = cheb(poly)
-        assert_rel(C.polygon_signed_distance(poly, centre), radius, 1e-12)  # inscribed
+        assert_rel(contacts.polygon_signed_distance(poly, centre), radius, 1e-12)  # inscribed
         grid = np.stack(np.meshgrid(*[np.linspace(poly[:, i].min(), poly[:, i].max(), 200) for i in range(2)]),
                         -1).reshape(-1, 2)
         best = np.max(np_signed_distance_many(poly, grid))
@@ -492,15 +492,15 @@ def test_chebyshev_centre_triangle_hexagon_random():
 @pytest.mark.parametrize("inscribed", [True, False])
 def test_friction_pyramid_classifies_forces_near_the_facets(n, inscribed):
     mu, fz = 0.6, 10.0
-    Cm = np.asarray(C.friction_pyramid(mu, n, inscribed))
+    Cm = np.asarray(contacts.friction_pyramid(mu, n, inscribed))
     mu_f = mu * np.cos(np.pi / n) if inscribed else mu
     for k in range(n):
         phi = 2 * np.pi * k / n
         for s, inside in ((1 - 1e-6, True), (1 + 1e-6, False)):
             f = np.array([s * mu_f * fz * np.cos(phi), s * mu_f * fz * np.sin(phi), fz])
             assert bool(np.all(Cm @ f <= 0)) == inside
-            assert (float(C.friction_pyramid_margin(f, mu, n, inscribed)) > 0) == inside
-    G = np.asarray(C.friction_pyramid_generators(mu, n, inscribed))
+            assert (float(contacts.friction_pyramid_margin(f, mu, n, inscribed)) > 0) == inside
+    G = np.asarray(contacts.friction_pyramid_generators(mu, n, inscribed))
     radius = np.linalg.norm(G[:2], axis=0)
     assert_rel(radius, np.full(n, mu if inscribed else mu / np.cos(np.pi / n)), 1e-14)
     CG = Cm @ G
@@ -510,18 +510,18 @@ def test_friction_pyramid_classifies_forces_near_the_facets(n, inscribed):
         f = rng.normal(size=(2000, 3)) + np.array([0, 0, 1.5])
         acc = np.all(f @ Cm.T <= 0, axis=1)
         assert acc.sum() > 100
-        assert np.all(np.asarray(jax.vmap(C.friction_cone_margin, (0, None))(f[acc], mu)) >= -1e-12)
+        assert np.all(np.asarray(jax.vmap(contacts.friction_cone_margin, (0, None))(f[acc], mu)) >= -1e-12)
     assert not np.all(Cm @ np.array([0, 0, -1.0]) <= 0)  # pulling is rejected
 
 
 def test_friction_cone_margin_and_surface_pyramid_world():
     mu = 0.5
-    assert float(C.friction_cone_margin(jnp.array([3.0, 4.0, 20.0]), mu)) == pytest.approx(5.0)
+    assert float(contacts.friction_cone_margin(jnp.array([3.0, 4.0, 20.0]), mu)) == pytest.approx(5.0)
     rng = np.random.default_rng(15)
     R = random_rotation(rng)
-    s = C.rectangle(0.2, 0.1, mu=mu).at(R, np.zeros(3))
+    s = contacts.rectangle(0.2, 0.1, mu=mu).at(R, np.zeros(3))
     f_S = np.array([0.2, -0.1, 1.0])
-    assert_rel(C.surface_friction_pyramid(s, 6, world=True) @ (R @ f_S), C.surface_friction_pyramid(s, 6) @ f_S,
+    assert_rel(contacts.surface_friction_pyramid(s, 6, world=True) @ (R @ f_S), contacts.surface_friction_pyramid(s, 6) @ f_S,
                1e-12)
 
 
@@ -542,7 +542,7 @@ def test_contact_wrench_cone_agrees_with_corner_forces(centre):
     (checked with an independent NNLS on random wrenches, both classes populated)."""
     length, width, mu = 0.2, 0.1, 0.8
     mu_f = mu / np.sqrt(2)
-    Cm = np.asarray(C.rectangle_wrench_cone(length, width, mu, centre))
+    Cm = np.asarray(contacts.rectangle_wrench_cone(length, width, mu, centre))
     G = _cwc_generators_np(length, width, centre, mu_f)
     rng = np.random.default_rng(16)
     assert np.all(Cm @ G <= 1e-12)  # every generator is in the cone (by construction)
@@ -568,13 +568,13 @@ def test_contact_wrench_cone_agrees_with_corner_forces(centre):
 def test_surface_wrench_cone_world_and_generators():
     rng = np.random.default_rng(17)
     R, o = random_rotation(rng), rng.normal(size=3)
-    s = C.rectangle(0.2, 0.1, centre=(0.02, 0.01), mu=0.6).at(R, o)
-    C_S = np.asarray(C.surface_wrench_cone(s))
-    assert_rel(C_S, C.rectangle_wrench_cone(0.2, 0.1, 0.6, (0.02, 0.01)), 1e-13)
+    s = contacts.rectangle(0.2, 0.1, centre=(0.02, 0.01), mu=0.6).at(R, o)
+    C_S = np.asarray(contacts.surface_wrench_cone(s))
+    assert_rel(C_S, contacts.rectangle_wrench_cone(0.2, 0.1, 0.6, (0.02, 0.01)), 1e-13)
     w_S = rng.normal(size=6)
-    w_W = np.asarray(C.wrench_surface_to_world(s, w_S))
-    assert_rel(C.surface_wrench_cone(s, world=True) @ w_W, C_S @ w_S, 1e-12)
-    G = np.asarray(C.wrench_cone_generators(s.vertices, s.mu, 4))
+    w_W = np.asarray(contacts.wrench_surface_to_world(s, w_S))
+    assert_rel(contacts.surface_wrench_cone(s, world=True) @ w_W, C_S @ w_S, 1e-12)
+    G = np.asarray(contacts.wrench_cone_generators(s.vertices, s.mu, 4))
     assert G.shape == (6, 16)
     assert np.all(C_S @ G <= 1e-12)
     assert_rel(np.sort(G, axis=1), np.sort(_cwc_generators_np(0.2, 0.1, (0.02, 0.01), 0.6 / np.sqrt(2)), axis=1),
@@ -585,27 +585,27 @@ def test_surface_wrench_cone_world_and_generators():
 # contact stability
 # ----------------------------------------------------------------------------------------
 def test_contact_is_stable_cases():
-    s = C.rectangle(0.2, 0.1, mu=0.5)
-    ok = C.contact_is_stable(s, force_at(np.array([0.05, 0.02, 0]), np.array([1, 1, 20.0])))
+    s = contacts.rectangle(0.2, 0.1, mu=0.5)
+    ok = contacts.contact_is_stable(s, force_at(np.array([0.05, 0.02, 0]), np.array([1, 1, 20.0])))
     assert bool(ok.stable) and bool(ok.unilateral) and bool(ok.cop_inside) and bool(ok.friction_ok)
     assert_rel(ok.cop_margin, 0.03, 1e-12)
     assert_rel(ok.friction_margin, 10 - np.sqrt(2), 1e-12)
-    tipping = C.contact_is_stable(s, force_at(np.array([0.12, 0.0, 0]), np.array([0, 0, 20.0])))
+    tipping = contacts.contact_is_stable(s, force_at(np.array([0.12, 0.0, 0]), np.array([0, 0, 20.0])))
     assert not bool(tipping.stable) and not bool(tipping.cop_inside) and bool(tipping.friction_ok)
     assert_rel(tipping.cop_margin, -0.02, 1e-12)
-    slipping = C.contact_is_stable(s, np.array([15.0, 0, 20, 0, 0, 0]))
+    slipping = contacts.contact_is_stable(s, np.array([15.0, 0, 20, 0, 0, 0]))
     assert not bool(slipping.stable) and bool(slipping.cop_inside) and not bool(slipping.friction_ok)
-    pulling = C.contact_is_stable(s, np.array([0, 0, -20.0, 0, 0, 0]))
+    pulling = contacts.contact_is_stable(s, np.array([0, 0, -20.0, 0, 0, 0]))
     assert not bool(pulling.stable) and not bool(pulling.unilateral) and not bool(pulling.friction_ok)
     # inscribed 4-pyramid is stricter than the cone: |f_t| = 0.4 f_z passes the cone only
     f = np.array([8.0, 0, 20, 0, 0, 0])
-    assert bool(C.contact_is_stable(s, f).friction_ok) and not bool(C.contact_is_stable(s, f, n_facets=4).friction_ok)
+    assert bool(contacts.contact_is_stable(s, f).friction_ok) and not bool(contacts.contact_is_stable(s, f, n_facets=4).friction_ok)
     # the world variant agrees
     rng = np.random.default_rng(18)
     sw = s.at(random_rotation(rng), rng.normal(size=3))
     w_S = force_at(np.array([0.05, 0.02, 0]), np.array([1, 1, 20.0]))
-    ref = C.contact_is_stable(sw, w_S)
-    out = C.contact_is_stable_world(sw, C.wrench_surface_to_world(sw, w_S))
+    ref = contacts.contact_is_stable(sw, w_S)
+    out = contacts.contact_is_stable_world(sw, contacts.wrench_surface_to_world(sw, w_S))
     assert bool(out.stable) == bool(ref.stable)
     assert_rel(out.cop, ref.cop, 1e-12)
 
@@ -613,18 +613,18 @@ def test_contact_is_stable_cases():
 def test_point_contact():
     rng = np.random.default_rng(19)
     n = rng.normal(size=3)
-    pc = C.point_contact([0.1, 0.2, 0.3], n, mu=0.4)
+    pc = contacts.point_contact([0.1, 0.2, 0.3], n, mu=0.4)
     assert_rel(pc.normal, n / np.linalg.norm(n), 1e-14)
-    B = np.asarray(C.tangent_basis(pc.normal))
+    B = np.asarray(contacts.tangent_basis(pc.normal))
     assert_rel(B.T @ B, np.eye(3), 1e-14)
     assert np.linalg.det(B) == pytest.approx(1.0) and np.allclose(B[:, 2], pc.normal)
     t = B[:, 0]
     inside = 10 * pc.normal + 3.9 * t
     outside = 10 * pc.normal + 4.1 * t
-    assert bool(C.point_contact_is_stable(pc, inside).stable)
-    assert not bool(C.point_contact_is_stable(pc, outside).stable)
-    assert not bool(C.point_contact_is_stable(pc, -inside).stable)
-    Cw = np.asarray(C.point_contact_friction_pyramid(pc, 8))
+    assert bool(contacts.point_contact_is_stable(pc, inside).stable)
+    assert not bool(contacts.point_contact_is_stable(pc, outside).stable)
+    assert not bool(contacts.point_contact_is_stable(pc, -inside).stable)
+    Cw = np.asarray(contacts.point_contact_friction_pyramid(pc, 8))
     assert np.all(Cw @ (10 * pc.normal + 0.3 * t) <= 0) and not np.all(Cw @ outside <= 0)
 
 
@@ -634,15 +634,15 @@ def test_point_contact():
 def test_random_batches_under_vmap_and_jit():
     rng = np.random.default_rng(20)
     w = rng.normal(size=(256, 6)) + np.array([0, 0, 3, 0, 0, 0])
-    z, ok = jax.jit(jax.vmap(C.zmp))(w)
+    z, ok = jax.jit(jax.vmap(contacts.zmp))(w)
     assert_rel(z, np.stack([-w[:, 4] / w[:, 2], w[:, 3] / w[:, 2]], 1), 1e-12)
     assert bool(jnp.all(ok))
-    ax = jax.jit(jax.vmap(C.poinsot_axis))(w)
+    ax = jax.jit(jax.vmap(contacts.poinsot_axis))(w)
     f, m = w[:, :3], w[:, 3:]
     assert_rel(ax.point, np.cross(f, m) / np.sum(f * f, 1, keepdims=True), 1e-12)  # eq. A1
     assert_rel(ax.lambda_mu, np.sum(f * m, 1) / np.linalg.norm(f, axis=1), 1e-12)
-    s = C.rectangle(0.2, 0.1, mu=0.7)
-    st = jax.jit(jax.vmap(C.contact_is_stable, in_axes=(None, 0)))(s, w)
+    s = contacts.rectangle(0.2, 0.1, mu=0.7)
+    st = jax.jit(jax.vmap(contacts.contact_is_stable, in_axes=(None, 0)))(s, w)
     want_cop = np.stack([-w[:, 4] / w[:, 2], w[:, 3] / w[:, 2]], 1)
     want_in = np.array([np_signed_distance(np.asarray(s.vertices), p) >= 0 for p in want_cop])
     want_fr = 0.7 * w[:, 2] - np.linalg.norm(w[:, :2], axis=1) >= 0
@@ -651,18 +651,18 @@ def test_random_batches_under_vmap_and_jit():
 
 
 def test_float32_inputs_give_float32_outputs():
-    s64 = C.rectangle(0.2, 0.1, centre=(0.01, 0.0), mu=0.5)
-    s32 = C.rectangle(0.2, 0.1, centre=(0.01, 0.0), mu=0.5, dtype=jnp.float32)
+    s64 = contacts.rectangle(0.2, 0.1, centre=(0.01, 0.0), mu=0.5)
+    s32 = contacts.rectangle(0.2, 0.1, centre=(0.01, 0.0), mu=0.5, dtype=jnp.float32)
     w = np.array([1.0, -2.0, 30.0, 0.3, -0.5, 0.1])
     w32 = jnp.asarray(w, jnp.float32)
     pairs = [
-        (C.cop(w32)[0], C.cop(w)[0]),
-        (C.poinsot_axis(w32).point, C.poinsot_axis(w).point),
-        (C.contact_is_stable(s32, w32).cop_margin, C.contact_is_stable(s64, w).cop_margin),
-        (C.chebyshev_centre(s32.vertices)[0], C.chebyshev_centre(s64.vertices)[0]),
-        (C.surface_wrench_cone(s32), C.surface_wrench_cone(s64)),
-        (C.friction_pyramid(jnp.float32(0.5), 6), C.friction_pyramid(0.5, 6)),
-        (C.cop_world(s32, w32)[0], C.cop_world(s64, w)[0]),
+        (contacts.cop(w32)[0], contacts.cop(w)[0]),
+        (contacts.poinsot_axis(w32).point, contacts.poinsot_axis(w).point),
+        (contacts.contact_is_stable(s32, w32).cop_margin, contacts.contact_is_stable(s64, w).cop_margin),
+        (contacts.chebyshev_centre(s32.vertices)[0], contacts.chebyshev_centre(s64.vertices)[0]),
+        (contacts.surface_wrench_cone(s32), contacts.surface_wrench_cone(s64)),
+        (contacts.friction_pyramid(jnp.float32(0.5), 6), contacts.friction_pyramid(0.5, 6)),
+        (contacts.cop_world(s32, w32)[0], contacts.cop_world(s64, w)[0]),
     ]
     for a, b in pairs:
         assert a.dtype == jnp.float32 and b.dtype == jnp.float64
@@ -676,29 +676,29 @@ def test_check_grads_smooth_functions():
     """Forward and reverse mode against central differences (functions jitted: one compile each)."""
     rng = np.random.default_rng(21)
     R, o = random_rotation(rng), rng.normal(size=3)
-    s = C.rectangle(0.2, 0.1, mu=0.6).at(R, o)
+    s = contacts.rectangle(0.2, 0.1, mu=0.6).at(R, o)
     w = rng.normal(size=6) + np.array([0, 0, 8.0, 0, 0, 0])
-    w_W = np.asarray(C.wrench_surface_to_world(s, w))
+    w_W = np.asarray(contacts.wrench_surface_to_world(s, w))
     tri = np.array([[0.0, 0.0], [3.0, 0.0], [0.5, 2.0]])
 
     def check(f, *args):
         check_grads(jax.jit(f), args, order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6, eps=1e-6)
 
-    check(lambda x: C.zmp(x)[0], w)
-    check(lambda x: C.poinsot_axis(x).point, w)
-    check(C.minimum_torque, w)
-    check(lambda x, Rm, p: C.cop_world(s.at(Rm, p), x)[0], w_W, R, o)
-    check(lambda x: C.fri_world(s, x)[0], -w_W)
-    check(lambda x: C.zmp_on_plane(x, o, R[:, 2] + 0.1)[0], w_W)
-    check(lambda x: C.global_cop(x, np.array([[0.1, 0, 0], [-0.1, 0.05, 0]]), np.zeros(3), [0, 0, 1])[0],
+    check(lambda x: contacts.zmp(x)[0], w)
+    check(lambda x: contacts.poinsot_axis(x).point, w)
+    check(contacts.minimum_torque, w)
+    check(lambda x, Rm, p: contacts.cop_world(s.at(Rm, p), x)[0], w_W, R, o)
+    check(lambda x: contacts.fri_world(s, x)[0], -w_W)
+    check(lambda x: contacts.zmp_on_plane(x, o, R[:, 2] + 0.1)[0], w_W)
+    check(lambda x: contacts.global_cop(x, np.array([[0.1, 0, 0], [-0.1, 0.05, 0]]), np.zeros(3), [0, 0, 1])[0],
           np.stack([w, w[::-1] + 3]))
     for p in ([0.02, 0.01], [0.3, 0.01], [0.3, 0.2]):  # inside; outside near an edge; near a corner
-        check(C.polygon_signed_distance, np.asarray(s.vertices), np.array(p))
-    check(lambda v: jnp.concatenate([C.chebyshev_centre(v)[0], C.chebyshev_centre(v)[1][None]]), tri)
-    check(C.friction_cone_margin, np.array([1.0, -2.0, 9.0]), 0.6)
-    check(lambda L, W, c: C.rectangle_wrench_cone(L, W, 0.7, c) @ w, 0.2, 0.1, np.array([0.02, 0.01]))
-    check(lambda x: C.contact_is_stable(s, x).cop_margin, w + np.array([0, 0, 0, 0.2, 0.1, 0]))
-    check(C.tangent_basis, np.array([0.1, 0.3, 1.0]))
+        check(contacts.polygon_signed_distance, np.asarray(s.vertices), np.array(p))
+    check(lambda v: jnp.concatenate([contacts.chebyshev_centre(v)[0], contacts.chebyshev_centre(v)[1][None]]), tri)
+    check(contacts.friction_cone_margin, np.array([1.0, -2.0, 9.0]), 0.6)
+    check(lambda L, W, c: contacts.rectangle_wrench_cone(L, W, 0.7, c) @ w, 0.2, 0.1, np.array([0.02, 0.01]))
+    check(lambda x: contacts.contact_is_stable(s, x).cop_margin, w + np.array([0, 0, 0, 0.2, 0.1, 0]))
+    check(contacts.tangent_basis, np.array([0.1, 0.3, 1.0]))
 
 
 def _grad_finite(fn, x):
@@ -712,21 +712,21 @@ COUPLE = np.array([0.0, 0.0, 0.0, 1.0, 2.0, 0.0])  # zero force, non-zero torque
 
 
 @pytest.mark.parametrize("name, fn, x, valid", [
-    ("zmp fz=0", lambda w: C.zmp(w), IN_PLANE, lambda out: out[1]),
-    ("cop fz=0", lambda w: C.cop(w), IN_PLANE, lambda out: out[1]),
-    ("cop zero", lambda w: C.cop(w), Z6, lambda out: out[1]),
-    ("cop_world zero", lambda w: C.cop_world(C.rectangle(0.2, 0.1), w), Z6, lambda out: out[1]),
-    ("fri zero", lambda w: C.fri(w), Z6, lambda out: out[1]),
-    ("fri in-plane", lambda w: C.fri_world(C.rectangle(0.2, 0.1), w), IN_PLANE, lambda out: out[1]),
-    ("poinsot couple", lambda w: C.poinsot_axis(w), COUPLE, lambda out: out.valid),
-    ("poinsot zero", lambda w: C.poinsot_axis(w), Z6, lambda out: out.valid),
-    ("zmp_on_plane in-plane", lambda w: C.zmp_on_plane(w, np.zeros(3), [0, 0, 1.0]), IN_PLANE, lambda out: out[1]),
-    ("zmp_on_plane zero normal", lambda n: C.zmp_on_plane(np.array([0, 0, 5.0, 1, 0, 0]), np.zeros(3), n[:3]),
+    ("zmp fz=0", lambda w: contacts.zmp(w), IN_PLANE, lambda out: out[1]),
+    ("cop fz=0", lambda w: contacts.cop(w), IN_PLANE, lambda out: out[1]),
+    ("cop zero", lambda w: contacts.cop(w), Z6, lambda out: out[1]),
+    ("cop_world zero", lambda w: contacts.cop_world(contacts.rectangle(0.2, 0.1), w), Z6, lambda out: out[1]),
+    ("fri zero", lambda w: contacts.fri(w), Z6, lambda out: out[1]),
+    ("fri in-plane", lambda w: contacts.fri_world(contacts.rectangle(0.2, 0.1), w), IN_PLANE, lambda out: out[1]),
+    ("poinsot couple", lambda w: contacts.poinsot_axis(w), COUPLE, lambda out: out.valid),
+    ("poinsot zero", lambda w: contacts.poinsot_axis(w), Z6, lambda out: out.valid),
+    ("zmp_on_plane in-plane", lambda w: contacts.zmp_on_plane(w, np.zeros(3), [0, 0, 1.0]), IN_PLANE, lambda out: out[1]),
+    ("zmp_on_plane zero normal", lambda n: contacts.zmp_on_plane(np.array([0, 0, 5.0, 1, 0, 0]), np.zeros(3), n[:3]),
      Z6, lambda out: out[1]),
-    ("global_cop zero", lambda w: C.global_cop(jnp.stack([w, w]), np.eye(3)[:2], np.zeros(3), [0, 0, 1.0]), Z6,
+    ("global_cop zero", lambda w: contacts.global_cop(jnp.stack([w, w]), np.eye(3)[:2], np.zeros(3), [0, 0, 1.0]), Z6,
      lambda out: out[1]),
-    ("stability zero", lambda w: C.contact_is_stable(C.rectangle(0.2, 0.1), w), Z6, lambda out: out.unilateral),
-    ("point contact zero", lambda w: C.point_contact_is_stable(C.point_contact(np.zeros(3), [0, 0, 1.0]), w[:3]),
+    ("stability zero", lambda w: contacts.contact_is_stable(contacts.rectangle(0.2, 0.1), w), Z6, lambda out: out.unilateral),
+    ("point contact zero", lambda w: contacts.point_contact_is_stable(contacts.point_contact(np.zeros(3), [0, 0, 1.0]), w[:3]),
      Z6, lambda out: out.unilateral),
 ])
 def test_degenerate_cases_flag_and_have_finite_gradients(name, fn, x, valid):
@@ -743,19 +743,19 @@ def test_degenerate_cases_flag_and_have_finite_gradients(name, fn, x, valid):
 
 
 @pytest.mark.parametrize("name, fn, x", [
-    ("minimum_torque f=0", C.minimum_torque, COUPLE),
-    ("minimum_torque zero", C.minimum_torque, Z6),
-    ("signed distance at a vertex", lambda p: C.polygon_signed_distance(SQUARE, p[:2]), np.array([1.0, 1.0])),
-    ("signed distance on an edge", lambda p: C.polygon_signed_distance(SQUARE, p[:2]), np.array([1.0, 0.3])),
-    ("signed distance, zero-length edge", lambda p: C.polygon_signed_distance(
+    ("minimum_torque f=0", contacts.minimum_torque, COUPLE),
+    ("minimum_torque zero", contacts.minimum_torque, Z6),
+    ("signed distance at a vertex", lambda p: contacts.polygon_signed_distance(SQUARE, p[:2]), np.array([1.0, 1.0])),
+    ("signed distance on an edge", lambda p: contacts.polygon_signed_distance(SQUARE, p[:2]), np.array([1.0, 0.3])),
+    ("signed distance, zero-length edge", lambda p: contacts.polygon_signed_distance(
         jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), p), np.array([2.0, 2.0])),
-    ("friction margin, f_t = 0", lambda f: C.friction_cone_margin(f, 0.5), np.array([0.0, 0.0, 3.0])),
-    ("friction margin, f = 0", lambda f: C.friction_cone_margin(f, 0.5), np.zeros(3)),
-    ("tangent basis, zero normal", C.tangent_basis, np.zeros(3)),
-    ("traced zero normal", jax.jit(lambda n: C.point_contact(np.zeros(3), n).normal), np.zeros(3)),
-    ("surface zmp with zero force", lambda w: C.zmp(w)[0], Z6),
-    ("chebyshev, repeated vertex", lambda v: jnp.concatenate([*C.chebyshev_centre(v.reshape(5, 2))[:1],
-                                                             C.chebyshev_centre(v.reshape(5, 2))[1][None]]),
+    ("friction margin, f_t = 0", lambda f: contacts.friction_cone_margin(f, 0.5), np.array([0.0, 0.0, 3.0])),
+    ("friction margin, f = 0", lambda f: contacts.friction_cone_margin(f, 0.5), np.zeros(3)),
+    ("tangent basis, zero normal", contacts.tangent_basis, np.zeros(3)),
+    ("traced zero normal", jax.jit(lambda n: contacts.point_contact(np.zeros(3), n).normal), np.zeros(3)),
+    ("surface zmp with zero force", lambda w: contacts.zmp(w)[0], Z6),
+    ("chebyshev, repeated vertex", lambda v: jnp.concatenate([*contacts.chebyshev_centre(v.reshape(5, 2))[:1],
+                                                             contacts.chebyshev_centre(v.reshape(5, 2))[1][None]]),
      np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]).ravel()),
 ])
 def test_guards_give_finite_values_and_gradients(name, fn, x):
@@ -765,14 +765,14 @@ def test_guards_give_finite_values_and_gradients(name, fn, x):
 
 
 def test_degenerate_values_are_the_documented_fallbacks():
-    assert_rel(C.minimum_torque(COUPLE), np.sqrt(5.0), 1e-14)  # a couple: same torque everywhere
-    assert float(C.minimum_torque(Z6)) == 0.0
-    assert_rel(C.zmp(IN_PLANE)[0], np.zeros(2), 0)
-    assert_rel(C.poinsot_axis(COUPLE).direction, np.zeros(3), 0)
-    assert_rel(C.tangent_basis(jnp.zeros(3)), np.eye(3), 0)
-    assert float(C.polygon_signed_distance(jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+    assert_rel(contacts.minimum_torque(COUPLE), np.sqrt(5.0), 1e-14)  # a couple: same torque everywhere
+    assert float(contacts.minimum_torque(Z6)) == 0.0
+    assert_rel(contacts.zmp(IN_PLANE)[0], np.zeros(2), 0)
+    assert_rel(contacts.poinsot_axis(COUPLE).direction, np.zeros(3), 0)
+    assert_rel(contacts.tangent_basis(jnp.zeros(3)), np.eye(3), 0)
+    assert float(contacts.polygon_signed_distance(jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
                                            jnp.array([0.25, 0.25]))) == pytest.approx(0.25)
     square_dup = jnp.array([[-1.0, -1.0], [1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) + 2.0
-    centre, radius = C.chebyshev_centre(square_dup)  # the zero-length edge is ignored
+    centre, radius = contacts.chebyshev_centre(square_dup)  # the zero-length edge is ignored
     assert_rel(centre, np.array([2.0, 2.0]), 1e-14)
     assert_rel(radius, 1.0, 1e-14)

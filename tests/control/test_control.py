@@ -17,8 +17,8 @@ import pytest
 from jax.test_util import check_grads
 
 from tests.conftest import assert_rel, mj_data_at, random_state
-from wbc_jax import contacts as CT
-from wbc_jax import dynamics as D
+from wbc_jax import contacts
+from wbc_jax import dynamics
 from wbc_jax.control import (S1, S2, S3, S4, S5, ControlError, MomentumGains, active_tasks, centroidal_wrench_map,
                              check_task_set, com_sinusoid, contact_mask, distribute_forces, foot_contact_frames,
                              fsm_step, momentum_rate_reference, prioritized_tsid, wrenches_to_world)
@@ -56,13 +56,13 @@ def _dyn(robot, state):
         Jdn=jnp.concatenate([F._frame_bias_acceleration(robot, st, i) for i in ids]),
         frame_pos=jnp.stack([S.point_kinematics(robot, st, i)[0] for i in ids]),
         points=jnp.stack([p for p, _ in frames]), rots=jnp.stack([R for _, R in frames]),
-        com=com, mass=D.total_mass(robot), H=A_G @ state.generalized_velocity(), A_G=A_G,
+        com=com, mass=dynamics.total_mass(robot), H=A_G @ state.generalized_velocity(), A_G=A_G,
         Hdot_bias=CE._centroidal_bias(robot, st),
     )
 
 
 def _fd(robot, state, tau, f):
-    return D.forward_dynamics(robot, state, tau, {FEET[0]: f[:6], FEET[1]: f[6:]})
+    return dynamics.forward_dynamics(robot, state, tau, {FEET[0]: f[:6], FEET[1]: f[6:]})
 
 
 dyn = jax.jit(_dyn)
@@ -370,13 +370,13 @@ def test_icub_feet_wrenches_have_cop_at_the_inscribed_circle_centre(icub, icub_s
     i.e. ``Hdot*_ang = (p - x_com) x (Hdot*_lin - m g)``, the multiplier's torque part
     vanishes and each foot gets ``[R_k^T (Hdot*_lin - m g) / 2; 0]``: zero torque at the
     centre of its inscribed circle, so its CoP is that centre (and the normal torque is zero)."""
-    sole = {s: CT.sole_surface(icub, s) for s in SIDES}
+    sole = {s: contacts.sole_surface(icub, s) for s in SIDES}
     for s, q in icub_states:
         d = mj_data_at(icub, s)
         for k, (side, site) in enumerate(zip(SIDES, FEET)):  # the centre from MuJoCo's site pose
             sid = icub.mj_model.site(site).id
             R, p = d.site_xmat[sid].reshape(3, 3), d.site_xpos[sid]
-            c, _ = CT.chebyshev_centre(sole[side].vertices)
+            c, _ = contacts.chebyshev_centre(sole[side].vertices)
             assert_rel(q["points"][k], p + R[:, :2] @ np.asarray(c), 1e-12)
             assert_rel(q["rots"][k], R, 1e-12)
         normals = q["rots"][:, :, 2]
@@ -394,7 +394,7 @@ def test_icub_feet_wrenches_have_cop_at_the_inscribed_circle_centre(icub, icub_s
             assert_rel(f[k, :3], q["rots"][k].T @ b_lin / 2, 1e-11)
             surface = sole[side].at(q["rots"][k], q["frame_pos"][k])
             Ww = np.concatenate([q["rots"][k] @ f[k, :3], q["rots"][k] @ f[k, 3:]])
-            cop, valid = CT.cop_world(surface, Ww, reference_point_W=q["points"][k])
+            cop, valid = contacts.cop_world(surface, Ww, reference_point_W=q["points"][k])
             assert bool(valid)
             assert_rel(cop, q["points"][k], 1e-10)
 
@@ -572,12 +572,12 @@ def _scan_unrolls(jaxpr, found):
 def test_householder_unroll_setting_reaches_every_new_trace(monkeypatch):
     """``HOUSEHOLDER_UNROLL`` is read each time ``pinv`` is traced, also after an earlier trace of
     the same shapes with another value (the GPU branch's QR loops: 18 reflections here)."""
-    import wbc_jax.control.tsid as T
+    from wbc_jax.control import tsid
 
     a = jnp.asarray(np.random.default_rng(0).normal(size=(18, 50)))
     seen = []
     for unroll, expect in ((1, 1), (True, 18), (4, 4), (0, 18), (1, 1)):
-        monkeypatch.setattr(T, "HOUSEHOLDER_UNROLL", unroll)
+        monkeypatch.setattr(tsid, "HOUSEHOLDER_UNROLL", unroll)
         found = _scan_unrolls(jax.make_jaxpr(lambda x: pinv(x, 1e-9))(a).jaxpr, [])
         assert found and set(found) == {expect}, (unroll, found)
         seen.append(expect)

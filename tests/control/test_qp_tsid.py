@@ -14,7 +14,7 @@ import pytest
 from tests.conftest import random_state
 from tests.control.test_qp import reference
 from wbc_jax.control import qp as QP
-from wbc_jax.control import qp_tsid as QT
+from wbc_jax.control import qp_tsid
 from wbc_jax.dynamics import controller_quantities, total_mass
 
 proxsuite = pytest.importorskip("proxsuite")
@@ -39,7 +39,7 @@ def make_setup(robot):
         v = np.asarray(sole_surface(robot, side).vertices)
         rect.append([v[:, 0].min(), v[:, 0].max(), v[:, 1].min(), v[:, 1].max()])
     rect = jnp.asarray(rect)
-    tau_max = jnp.asarray(QT.torque_limits(robot))
+    tau_max = jnp.asarray(qp_tsid.torque_limits(robot))
     mass = float(total_mass(robot))
     f_grav = jnp.asarray([0, 0, -9.81 * mass, 0, 0, 0.0])
 
@@ -52,7 +52,7 @@ def make_setup(robot):
         Jdn = jnp.where(copy_contact, jnp.concatenate([Jdn[6:] + jdn_shift, Jdn[6:]]), Jdn)
         points = jnp.stack([q["pose"][f][0] for f in FEET])
         rots = jnp.stack([q["pose"][f][1] for f in FEET])
-        return QT.build_qp_tsid(q["M"], q["h"], Jc, Jdn, active, n, kinds=(QT.SURFACE, QT.SURFACE), points=points,
+        return qp_tsid.build_qp_tsid(q["M"], q["h"], Jc, Jdn, active, n, kinds=(qp_tsid.SURFACE, qp_tsid.SURFACE), points=points,
                                 rotations=rots, rectangles=rect, com=q["com"], f_grav=f_grav, hdot_star=hdot,
                                 qdd_star=qdd, tau_max=tau_max, mu=mu, f_min=f_min, cop_margin=cop_margin,
                                 weights=weights), rots
@@ -77,7 +77,7 @@ def _solve(setup, **changes):
     return prob, np.asarray(rots), out.qp, out
 
 
-solve_tsid_batch = jax.jit(jax.vmap(lambda p: QT.solve_qp_tsid(p, 38)))
+solve_tsid_batch = jax.jit(jax.vmap(lambda p: qp_tsid.solve_qp_tsid(p, 38)))
 
 
 def _np(prob, k):
@@ -85,8 +85,8 @@ def _np(prob, k):
 
 
 def test_sizes_are_documented():
-    assert QT.qp_sizes(38, 32, (QT.SURFACE, QT.SURFACE)) == dict(n=50, p=18, m=98)
-    assert QT.qp_sizes(38, 32, (QT.SURFACE, QT.SURFACE, QT.POINT, QT.POINT)) == dict(n=62, p=30, m=108)
+    assert qp_tsid.qp_sizes(38, 32, (qp_tsid.SURFACE, qp_tsid.SURFACE)) == dict(n=50, p=18, m=98)
+    assert qp_tsid.qp_sizes(38, 32, (qp_tsid.SURFACE, qp_tsid.SURFACE, qp_tsid.POINT, qp_tsid.POINT)) == dict(n=62, p=30, m=108)
 
 
 def test_matches_reference_and_meets_every_constraint(setup):
@@ -181,9 +181,9 @@ def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
     build = jax.jit(jax.vmap(setup["build"], in_axes=(0,) * 9 + (None,)))
     args = [inp[k] for k in ("state", "hdot", "qdd", "mu", "f_min", "active", "jdn_shift", "copy_contact",
                              "cop_margin")]
-    base = build(*args, QT.QPTSIDWeights.create(dtype))[0]
+    base = build(*args, qp_tsid.QPTSIDWeights.create(dtype))[0]
     w_i = 0.5
-    withi = build(*args, QT.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0]
+    withi = build(*args, qp_tsid.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0]
     q = jax.jit(jax.vmap(lambda s: controller_quantities(robot, s, FEET)))(inp["state"])
     P = np.asarray(withi.H - base.H)
     assert np.max(np.abs(P[:, :38])) == 0 and np.max(np.abs(P[:, :, :38])) == 0
@@ -192,13 +192,13 @@ def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
         Q = _internal_wrench_basis(pts, np.asarray(q["com"][k]))
         np.testing.assert_allclose(P[k, 38:, 38:], w_i * Q @ Q.T, atol=1e-9)
     one = [a if i != 5 else jnp.asarray(np.tile([True, False], (N_STATES, 1))) for i, a in enumerate(args)]
-    d1 = build(*one, QT.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0].H - build(
-        *one, QT.QPTSIDWeights.create(dtype))[0].H
+    d1 = build(*one, qp_tsid.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0].H - build(
+        *one, qp_tsid.QPTSIDWeights.create(dtype))[0].H
     assert np.max(np.abs(np.asarray(d1))) <= 1e-9
 
     internal = []
     for w in (0.0, 1e-2, 1e-1):
-        prob = build(*args, QT.QPTSIDWeights.create(dtype, internal_force_reg=w))[0]
+        prob = build(*args, qp_tsid.QPTSIDWeights.create(dtype, internal_force_reg=w))[0]
         res = solve_tsid_batch(prob)
         assert np.all(np.asarray(res.qp.status) == QP.SOLVED), w
         f = np.asarray(res.f)
@@ -218,11 +218,11 @@ def test_iterate_at_iteration_limit_is_used_only_if_every_row_holds():
     problem does not excuse a friction row violated by 1e-3 (a bound relative to the largest
     right-hand side would: 10 tol (1 + 5e4) = 5e-2). Rows switched off (d = inf) are not tested."""
     n = 3
-    prob = QT.QPTSIDProblem(H=jnp.eye(n), g=jnp.zeros(n), A=jnp.array([[0.0, 0.0, 2.0]]), b=jnp.array([2.0]),
+    prob = qp_tsid.QPTSIDProblem(H=jnp.eye(n), g=jnp.zeros(n), A=jnp.array([[0.0, 0.0, 2.0]]), b=jnp.array([2.0]),
                             C=jnp.array([[3.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]]),
                             d=jnp.array([0.0, 5e4, jnp.inf]), T=jnp.eye(n), t0=jnp.zeros(n), tau_max=jnp.ones(n))
     rel = 10 * QP.default_tol(jnp.float64)
-    ok = lambda x: bool(QT._rows_accurate(prob, jnp.asarray(x), rel))  # noqa: E731
+    ok = lambda x: bool(qp_tsid._rows_accurate(prob, jnp.asarray(x), rel))  # noqa: E731
     assert ok([0.0, 5e4, 1.0])  # every row holds; the switched-off row 'violated' by 5e4
     assert not ok([1e-3, 0.0, 1.0])  # friction-like row 0: 1e-3 past its bound (normalized: 3 x_0 <= 0)
     assert ok([5e-8, 0.0, 1.0])  # 5e-8 past it: within 10 tol = 1e-7
@@ -281,7 +281,7 @@ def test_torque_gradient_matches_finite_differences(setup):
     def loss(mu, hdot):
         prob, _ = setup["build"](st, hdot, inp["qdd"], mu, inp["f_min"], inp["active"], inp["jdn_shift"],
                                  inp["copy_contact"], inp["cop_margin"])
-        out = QT.solve_qp_tsid(prob, robot.nv)
+        out = qp_tsid.solve_qp_tsid(prob, robot.nv)
         return jnp.dot(w, out.tau), out.ok
 
     vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
@@ -344,19 +344,19 @@ def test_qp_weight_options_reach_the_controller_parameters():
     others keep their defaults, in the parameters' dtype; the analytic controller has none."""
     import argparse
 
-    from experiments import double_support as DS
+    from experiments import double_support
 
-    e = DS.setup("iCubGazeboV2_5", duration=1.5, controller="qp")
+    e = double_support.setup("iCubGazeboV2_5", duration=1.5, controller="qp")
     args = argparse.Namespace(controller="qp", qp_weight=["internal_force_reg=1e-2", "force_reg=2e-4"])
-    e2, w = DS.apply_qp_weights(e, args)
-    defaults = QT.QPTSIDWeights()
+    e2, w = double_support.apply_qp_weights(e, args)
+    defaults = qp_tsid.QPTSIDWeights()
     assert w == dict({f: float(getattr(defaults, f)) for f in w}, internal_force_reg=1e-2, force_reg=2e-4)
     qw = e2["params"].qp_weights
     assert float(qw.internal_force_reg) == 1e-2 and float(qw.posture) == float(defaults.posture)
     assert qw.force_reg.dtype == e["params"].q_des.dtype
     assert e["params"].qp_weights.internal_force_reg == 0  # the input left alone
-    assert DS.apply_qp_weights(e, argparse.Namespace(controller="analytic", qp_weight=[]))[1] is None
+    assert double_support.apply_qp_weights(e, argparse.Namespace(controller="analytic", qp_weight=[]))[1] is None
     with pytest.raises(ValueError, match="given twice"):
-        DS.qp_weights_from_args(argparse.Namespace(controller="qp", qp_weight=["force_reg=1", "force_reg=2"]))
+        double_support.qp_weights_from_args(argparse.Namespace(controller="qp", qp_weight=["force_reg=1", "force_reg=2"]))
     with pytest.raises(ValueError, match="not a number"):
-        DS.qp_weights_from_args(argparse.Namespace(controller="qp", qp_weight=["posture=fast"]))
+        double_support.qp_weights_from_args(argparse.Namespace(controller="qp", qp_weight=["posture=fast"]))

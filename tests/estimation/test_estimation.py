@@ -8,7 +8,7 @@ import pytest
 
 import wbc_jax
 from tests.conftest import assert_rel, random_state
-from wbc_jax import estimation as E
+from wbc_jax import estimation
 from wbc_jax.errors import ShapeError, UnknownNameError
 
 BODIES = ("l_foot", "r_foot", "l_hand", "r_forearm")
@@ -39,7 +39,7 @@ def simulate(robot, m, state, wrenches, rng):
 
 
 def com_contact(m, body, kind="wrench", normal=None):
-    return E.Contact(body, tuple(m.body_ipos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)]), kind, normal)
+    return estimation.Contact(body, tuple(m.body_ipos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)]), kind, normal)
 
 
 _jit_cache = {}
@@ -48,7 +48,7 @@ _jit_cache = {}
 def jitted(name, robot, contacts, **kw):
     key = (name, robot.info, tuple(contacts), tuple(sorted(kw.items())))
     if key not in _jit_cache:
-        fn = getattr(E, name)
+        fn = getattr(estimation, name)
         if name == "predict_ft":  # (state, nudot, wrenches)
             f = lambda s, a, w: fn(robot, s, a, contacts, w, **kw)  # noqa: E731
         elif name == "internal_wrenches":  # (state, nudot, ft, wrenches)
@@ -60,7 +60,7 @@ def jitted(name, robot, contacts, **kw):
 
 
 def test_partition_has_the_seven_icub_subtrees(icub):
-    part = E.subtree_partition(icub)
+    part = estimation.subtree_partition(icub)
     assert part.n == 7
     assert set(part.names) == {"root_link", "l_hip_3", "r_hip_3", "l_foot", "r_foot", "l_upper_arm", "r_upper_arm"}
     sizes = {n: len(part.members(k)) for k, n in enumerate(part.names)}
@@ -77,7 +77,7 @@ def test_recovers_applied_wrenches_torques_and_ft_readings(icub, plant):
         s = random_state(icub, rng)
         applied = {b: 10 * rng.normal(size=6) for b in BODIES}
         d, nudot = simulate(icub, plant, s, applied, rng)
-        ft = E.ft_from_mujoco(icub, d)
+        ft = estimation.ft_from_mujoco(icub, d)
         est = jitted("estimate_external_wrenches", icub, contacts)(s, nudot, ft)
         assert not np.any(est.underdetermined) and bool(est.valid)
         for b, w in zip(BODIES, np.asarray(est.wrenches)):
@@ -112,7 +112,7 @@ def test_force_and_force_norm_contacts(icub, plant):
                "r_foot": np.concatenate([rng.normal(size=3) * 20, np.zeros(3)])}
     d, nudot = simulate(icub, plant, s, applied, rng)
     contacts = [com_contact(plant, "l_foot", "force_norm", tuple(n_local)), com_contact(plant, "r_foot", "force")]
-    est = jitted("estimate_external_wrenches", icub, contacts)(s, nudot, E.ft_from_mujoco(icub, d))
+    est = jitted("estimate_external_wrenches", icub, contacts)(s, nudot, estimation.ft_from_mujoco(icub, d))
     assert_rel(est.wrenches[0], applied["l_foot"], 1e-6)
     assert_rel(est.wrenches[1], applied["r_foot"], 1e-6)
     assert not np.any(est.underdetermined)
@@ -123,11 +123,11 @@ def test_underdetermined_subtrees_get_min_norm_solution_and_flag(icub, plant):
     s = random_state(icub, rng)
     applied = {"l_hand": 5 * rng.normal(size=6)}
     d, nudot = simulate(icub, plant, s, applied, rng)
-    ft = E.ft_from_mujoco(icub, d)
+    ft = estimation.ft_from_mujoco(icub, d)
     # two full wrenches on one arm side: 12 unknowns for 6 equations
     contacts = [com_contact(plant, "l_hand"), com_contact(plant, "l_forearm")]
     est = jitted("estimate_external_wrenches", icub, contacts)(s, nudot, ft)
-    part = E.subtree_partition(icub)
+    part = estimation.subtree_partition(icub)
     k = part.names.index("l_upper_arm")
     assert bool(est.underdetermined[k]) and int(np.sum(est.underdetermined)) == 1
     assert np.all(np.isfinite(est.wrenches)) and est.residuals[k] < 1e-8
@@ -161,10 +161,10 @@ def test_kinematics_from_an_imu_give_the_same_estimate(icub, plant):
     mujoco.mj_objectAcceleration(plant, d, mujoco.mjtObj.mjOBJ_SITE, sid, acc, 1)  # includes -gravity
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, d.site_xmat[sid])
-    s_imu, nudot_imu = E.kinematics_from_imu(icub, imu, quat, vel[:3], acc[:3], acc[3:], s.joint_positions,
+    s_imu, nudot_imu = estimation.kinematics_from_imu(icub, imu, quat, vel[:3], acc[:3], acc[3:], s.joint_positions,
                                              s.joint_velocities, nudot[6:])
     contacts = [com_contact(plant, "r_foot")]
-    est = jitted("estimate_external_wrenches", icub, contacts)(s_imu, nudot_imu, E.ft_from_mujoco(icub, d))
+    est = jitted("estimate_external_wrenches", icub, contacts)(s_imu, nudot_imu, estimation.ft_from_mujoco(icub, d))
     assert_rel(est.wrenches[0], applied["r_foot"], 1e-6)
 
 
@@ -172,20 +172,20 @@ def test_bad_input(icub, plant):
     s = wbc_jax.RobotState.zero(icub)
     ft = np.zeros((6, 6))
     with pytest.raises(UnknownNameError, match="unknown frame 'l_fot'"):
-        E.estimate_external_wrenches(icub, s, jnp.zeros(38), ft, [E.Contact("l_fot", (0, 0, 0))])
+        estimation.estimate_external_wrenches(icub, s, jnp.zeros(38), ft, [estimation.Contact("l_fot", (0, 0, 0))])
     with pytest.raises(ValueError, match="kind must be one of"):
-        E.Contact("l_foot", (0, 0, 0), "torque")
+        estimation.Contact("l_foot", (0, 0, 0), "torque")
     with pytest.raises(ValueError, match="needs a normal"):
-        E.Contact("l_foot", (0, 0, 0), "force_norm")
+        estimation.Contact("l_foot", (0, 0, 0), "force_norm")
     with pytest.raises(ShapeError, match=r"ft_measurements must have shape \(6, 6\)"):
-        E.estimate_external_wrenches(icub, s, jnp.zeros(38), np.zeros((5, 6)), [])
+        estimation.estimate_external_wrenches(icub, s, jnp.zeros(38), np.zeros((5, 6)), [])
     bad = ft.copy()
     bad[3, 2] = np.nan
-    with pytest.raises(E.MeasurementError, match="r_foot_ft"):
-        E.estimate_external_wrenches(icub, s, jnp.zeros(38), bad, [])
+    with pytest.raises(estimation.MeasurementError, match="r_foot_ft"):
+        estimation.estimate_external_wrenches(icub, s, jnp.zeros(38), bad, [])
     contacts = [com_contact(plant, "l_foot")]
     est = jitted("estimate_external_wrenches", icub, contacts)(s, jnp.zeros(38), bad)  # inside jit: flag
     assert not bool(est.valid) and np.all(np.isfinite(est.wrenches))
     with pytest.raises(UnknownNameError, match="unknown frame 'nowhere'"):
-        E.kinematics_from_imu(icub, "nowhere", np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), np.zeros(3),
+        estimation.kinematics_from_imu(icub, "nowhere", np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), np.zeros(3),
                               np.zeros(32), np.zeros(32), np.zeros(32))

@@ -24,7 +24,7 @@ import pytest
 
 from wbc_jax.errors import DesignError, ResultsFolderError, UnknownNameError
 
-from experiments import sweep as S
+from experiments import sweep
 from experiments.sweep_loop import METRICS, PARAMETERS
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
@@ -35,7 +35,7 @@ SIZE, CHUNK = 16, 8  # two chunks, each 2 rollouts on each of the 4 devices
 
 
 def _design():
-    d = dict(S.DEFAULT_DESIGN, dtype="float64", duration=0.15, settle=0.05)
+    d = dict(sweep.DEFAULT_DESIGN, dtype="float64", duration=0.15, settle=0.05)
     d["fixed"] = dict(d["fixed"], push_impulse=4.0, push_time=0.06, push_direction=45.0, friction=0.8, ft_bias=1.0)
     return d
 
@@ -45,7 +45,7 @@ def ref(tmp_path_factory):
     """The uninterrupted reference sweep (4 devices: a chunk of 8 is 2 rollouts per device)."""
     assert len(jax.local_devices()) == 4, "tests/conftest.py forces 4 host devices"
     out = tmp_path_factory.mktemp("sweep") / "ref"
-    summary = S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
+    summary = sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
     assert json.loads((out / "manifest.json").read_text())["runs"][0]["n_devices"] == 4
     with np.load(out / "results.npz") as z:
         cols = {k: z[k] for k in z.files}
@@ -67,34 +67,34 @@ def _same(a, b, exact=True):
 
 
 def test_default_design_and_grid_counts():
-    d = S.normalize_design(S.load_design("default"))
+    d = sweep.normalize_design(sweep.load_design("default"))
     assert d["size"] == 4096 and [a["num"] for a in d["parameters"].values()] == [16, 16, 16]
-    t = S.expand_design(d)
+    t = sweep.expand_design(d)
     assert len(t["index"]) == 4096 and len(np.unique(np.stack([t[k] for k in d["parameters"]], 1), axis=0)) == 4096
     np.testing.assert_allclose(t["ft_noise_torque"], 0.1 * t["ft_noise"])
-    assert S._factor_counts(12, 3) == [3, 2, 2] and S._factor_counts(7, 2) == [7, 1]
+    assert sweep._factor_counts(12, 3) == [3, 2, 2] and sweep._factor_counts(7, 2) == [7, 1]
     # a four-contact design holds the CoM, as the experiment does, unless it asks for the sinusoid
-    fc = S.normalize_design({"experiment": "four_contacts", "parameters": {"table_height": [0.0, 0.01]}}, size=2)
-    assert S.expand_design(fc)["com_amplitude"].tolist() == [0.0, 0.0] and list(fc["parameters"]) == ["table_height"]
-    fc = S.normalize_design({"experiment": "four_contacts", "parameters": {"com_amplitude": [0.01, 0.02]}}, size=2)
-    assert S.expand_design(fc)["com_amplitude"].tolist() == [0.01, 0.02]
-    r = S.normalize_design({"kind": "random", "parameters": {"friction": {"uniform": [0.5, 1.0]}}}, size=5)
-    t = S.expand_design(r)
+    fc = sweep.normalize_design({"experiment": "four_contacts", "parameters": {"table_height": [0.0, 0.01]}}, size=2)
+    assert sweep.expand_design(fc)["com_amplitude"].tolist() == [0.0, 0.0] and list(fc["parameters"]) == ["table_height"]
+    fc = sweep.normalize_design({"experiment": "four_contacts", "parameters": {"com_amplitude": [0.01, 0.02]}}, size=2)
+    assert sweep.expand_design(fc)["com_amplitude"].tolist() == [0.01, 0.02]
+    r = sweep.normalize_design({"kind": "random", "parameters": {"friction": {"uniform": [0.5, 1.0]}}}, size=5)
+    t = sweep.expand_design(r)
     assert t["friction"].shape == (5,) and np.all((t["friction"] >= 0.5) & (t["friction"] <= 1.0))
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "experiments" / "designs").glob("*.json")),
                          ids=lambda p: p.stem)
 def test_every_shipped_design_is_valid_and_expands_to_its_size(path):
-    d = S.normalize_design(S.load_design(str(path)))
-    table = S.expand_design(d)
+    d = sweep.normalize_design(sweep.load_design(str(path)))
+    table = sweep.expand_design(d)
     assert d["size"] == 4096 and all(len(v) == 4096 for v in table.values())
     assert set(d["parameters"]) <= set(table) and d["experiment"] == "double_support"
 
 
 def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solver():
     path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_fast_plant.json"
-    fast, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
+    fast, default = sweep.normalize_design(sweep.load_design(str(path))), sweep.normalize_design(sweep.load_design("default"))
     assert (fast["solver_iterations"], fast["solver_ls_iterations"]) == (4, 8)
     assert (default["solver_iterations"], default["solver_ls_iterations"]) == (0, 0)
     same = {k for k in default if k not in ("name", "solver_iterations", "solver_ls_iterations")}
@@ -103,7 +103,7 @@ def test_shipped_fast_plant_design_is_the_default_study_with_a_capped_plant_solv
 
 def test_shipped_fast_feet_design_combines_the_capped_solver_and_the_feet_contacts():
     designs = Path(__file__).resolve().parents[2] / "experiments" / "designs"
-    both, fast, feet = (S.normalize_design(S.load_design(str(designs / f"default_{k}.json")))
+    both, fast, feet = (sweep.normalize_design(sweep.load_design(str(designs / f"default_{k}.json")))
                         for k in ("fast_feet", "fast_plant", "feet_contacts"))
     assert (both["solver_iterations"], both["solver_ls_iterations"], both["plant_contacts"]) == (4, 8, "feet")
     same = {k for k in fast if k not in ("name", "plant_contacts")}
@@ -119,10 +119,10 @@ def test_bent_knees_design_is_the_default_study_from_the_crouched_posture():
     from experiments.sweep_loop import BaseSpec, make_base
 
     path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_bent_knees.json"
-    bent, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
+    bent, default = sweep.normalize_design(sweep.load_design(str(path))), sweep.normalize_design(sweep.load_design("default"))
     assert bent["knee_bend"] == 0.4 and "knee_bend" not in default
     assert {k: bent[k] for k in default if k != "name"} == {k: default[k] for k in default if k != "name"}
-    assert S.design_hash(bent) != S.design_hash(default)
+    assert sweep.design_hash(bent) != sweep.design_hash(default)
     e = make_base(BaseSpec(duration=1.5, dtype="float64", knee_bend=0.4))
     m = e["plant"].mj_model
     np.testing.assert_array_equal(e["qpos0"], bent_knee_posture(m, m.key_qpos[0], 0.4))
@@ -141,7 +141,7 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     from wbc_jax.sim import feet_only_contacts, make_plant
 
     path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_feet_contacts.json"
-    feet, default = S.normalize_design(S.load_design(str(path))), S.normalize_design(S.load_design("default"))
+    feet, default = sweep.normalize_design(sweep.load_design(str(path))), sweep.normalize_design(sweep.load_design("default"))
     assert (feet["plant_contacts"], default["plant_contacts"]) == ("feet", "all")
     same = {k for k in default if k not in ("name", "plant_contacts")}
     assert {k: feet[k] for k in same} == {k: default[k] for k in same}
@@ -196,7 +196,7 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
 ])
 def test_bad_designs_are_refused(design, size, error, match, tmp_path):
     with pytest.raises(error, match=match):
-        S.run_sweep(design, size, tmp_path / "out", quiet=True)
+        sweep.run_sweep(design, size, tmp_path / "out", quiet=True)
     assert not (tmp_path / "out").exists()
 
 
@@ -206,8 +206,8 @@ def logs_fn():
     from wbc_jax.sim import FAST_COMPILE_OPTIONS
     from experiments.sweep_loop import rollout_logs
 
-    d = S.normalize_design(_design(), size=SIZE)
-    base = S._base(d)
+    d = sweep.normalize_design(_design(), size=SIZE)
+    base = sweep._base(d)
     fn = jax.jit(lambda p, k: rollout_logs(base, p, k))
     compiled = {}
 
@@ -276,16 +276,16 @@ def test_warp_plant_runner_takes_one_rollout_per_vmap_over_host_devices():
     runner plans one rollout per vmap there, and refuses a larger micro-batch before anything
     runs; on one device it keeps its usual micro-batch. (Planning only: nothing is compiled.)"""
     _warp_or_skip()
-    d = S.normalize_design(dict(_design(), dtype="float32", plant_impl="warp"), size=SIZE)
+    d = sweep.normalize_design(dict(_design(), dtype="float32", plant_impl="warp"), size=SIZE)
     devs = jax.local_devices()
     assert len(devs) == 4
-    r = S.Runner(d, devs)
+    r = sweep.Runner(d, devs)
     assert r.one_world and r._plan(SIZE) == (1, SIZE // 4)
     with pytest.raises(DesignError, match="one rollout per vmap"):
-        S.Runner(d, devs, micro_batch=2)
-    one = S.Runner(d, devs[:1])
+        sweep.Runner(d, devs, micro_batch=2)
+    one = sweep.Runner(d, devs[:1])
     assert not one.one_world and one._plan(SIZE) == (8, SIZE)
-    assert not S.Runner(S.normalize_design(_design(), size=SIZE), devs).one_world
+    assert not sweep.Runner(sweep.normalize_design(_design(), size=SIZE), devs).one_world
 
 
 def test_warp_plant_logs_match_the_reference_before_the_push(logs_fn):
@@ -298,11 +298,11 @@ def test_warp_plant_logs_match_the_reference_before_the_push(logs_fn):
     from experiments.sweep_loop import rollout_logs
 
     d, base, run = logs_fn
-    table = S.expand_design(d)
+    table = sweep.expand_design(d)
     p = {k: jnp.asarray(table[k][0]) for k in PARAMETERS}
     ref_logs = run(p, 0)
-    dw = S.normalize_design(dict(_design(), dtype="float32", plant_impl="warp"), size=SIZE)
-    bw = S._base(dw)
+    dw = sweep.normalize_design(dict(_design(), dtype="float32", plant_impl="warp"), size=SIZE)
+    bw = sweep._base(dw)
     key = jax.random.fold_in(jax.random.PRNGKey(d["seed"]), 0)
     logs = jax.tree_util.tree_map(np.asarray, jax.jit(lambda p, k: rollout_logs(bw, p, k))(
         {k: v.astype(jnp.float32) for k, v in p.items()}, key))
@@ -334,14 +334,14 @@ def test_push_moves_the_base(ref, logs_fn):
 
 def test_resume_after_an_injected_failure(ref, tmp_path):
     out = tmp_path / "resumed"
-    with pytest.raises(S.InjectedFailure):
-        S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True,
+    with pytest.raises(sweep.InjectedFailure):
+        sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True,
                     fail_after=1)
     man = json.loads((out / "manifest.json").read_text())
     assert man["runs"][0]["chunks_computed"] == [0] and not (out / "chunks" / "chunk_000001.json").exists()
     first = (out / "chunks" / "chunk_000000.npz").stat().st_mtime_ns
-    S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
-    S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)  # complete
+    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
+    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)  # complete
     man = json.loads((out / "manifest.json").read_text())
     assert [r["chunks_computed"] for r in man["runs"]] == [[0], [1], []]
     assert [man["chunks"][str(i)]["run"] for i in range(2)] == [0, 1]
@@ -378,7 +378,7 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert man["runs"][0]["n_devices"] == 4 and man["runs"][0]["chunks_computed"] == [0]
     assert not (out / "chunks" / "chunk_000001.json").exists()
-    S.run_sweep(str(design), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
+    sweep.run_sweep(str(design), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
     man = json.loads((out / "manifest.json").read_text())
     assert [r["chunks_computed"] for r in man["runs"]] == [[0], [1]]
     assert man["runs"][1]["n_devices"] == 4
@@ -393,7 +393,7 @@ def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
     man = json.loads((ref[0] / "manifest.json").read_text())
     need_1 = man["runs"][0]["memory_bytes_per_device"][f"1x{CHUNK // 4}"]
     assert need_1 > 0
-    real = S.Runner.compiled
+    real = sweep.Runner.compiled
     asked = []
 
     def compiled(self, micro, local_n):
@@ -403,9 +403,9 @@ def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
         self.memory[(micro, local_n)] = 2 * need_1
         return None, None, 2 * need_1  # never run: the runner splits first
 
-    monkeypatch.setattr(S.Runner, "compiled", compiled)
+    monkeypatch.setattr(sweep.Runner, "compiled", compiled)
     out = tmp_path / "split"
-    S.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=2, memory_limit=need_1 / 0.8 * 1.001,
+    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=2, memory_limit=need_1 / 0.8 * 1.001,
                 fast_compile=True, quiet=True)
     run = json.loads((out / "manifest.json").read_text())["runs"][0]
     assert asked[:2] == [2, 1] and set(asked) == {1, 2}
@@ -419,15 +419,15 @@ def test_results_folder_of_another_sweep_is_refused(ref, tmp_path):
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     other = dict(_design(), duration=0.2)
     with pytest.raises(ResultsFolderError, match="another sweep"):
-        S.run_sweep(other, SIZE, out, chunk=CHUNK, quiet=True)
+        sweep.run_sweep(other, SIZE, out, chunk=CHUNK, quiet=True)
     with pytest.raises(ResultsFolderError, match="--chunk"):
-        S.run_sweep(_design(), SIZE, out, chunk=2, quiet=True)
+        sweep.run_sweep(_design(), SIZE, out, chunk=2, quiet=True)
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
     stranger = tmp_path / "stranger"
     stranger.mkdir()
     (stranger / "notes.txt").write_text("mine")
     with pytest.raises(ResultsFolderError, match="no manifest"):
-        S.run_sweep(_design(), SIZE, stranger, quiet=True)
+        sweep.run_sweep(_design(), SIZE, stranger, quiet=True)
     assert sorted(p.name for p in stranger.iterdir()) == ["notes.txt"]
 
 

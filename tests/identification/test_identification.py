@@ -13,13 +13,13 @@ import pytest
 from jax.test_util import check_grads
 
 import wbc_jax
-from identification import base_parameters as BP
-from identification import excitation as X
+from identification import base_parameters
+from identification import excitation
 from identification import inertial as I
-from wbc_jax.robot import parameter_file as PF
+from wbc_jax.robot import parameter_file
 from tests.conftest import random_state
-from wbc_jax import dynamics as D
-from wbc_jax import estimation as E
+from wbc_jax import dynamics
+from wbc_jax import estimation
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
@@ -40,10 +40,10 @@ def cad(icub):
 def sim(icub, cad):
     """The pole plant with parameters perturbed from CAD (masses +-20 %, CoMs 1-2 cm, inertias
     +-30 %) and 8 Fourier excitations simulated in one batched MJX call (noise-free)."""
-    true = X.perturb_parameters(cad, seed=1)
-    plant = X.pole_plant(ROBOT, true)
-    ex = [X.random_fourier_excitation(icub, seed=s) for s in range(N_TRAJ)]
-    ds = X.simulate_excitation(plant, ex, DURATION, RECORD_EVERY)
+    true = excitation.perturb_parameters(cad, seed=1)
+    plant = excitation.pole_plant(ROBOT, true)
+    ex = [excitation.random_fourier_excitation(icub, seed=s) for s in range(N_TRAJ)]
+    ds = excitation.simulate_excitation(plant, ex, DURATION, RECORD_EVERY)
     half = ds.n_samples // 2
     return dict(true=true, plant=plant, excitations=ex, train=ds.select(slice(0, half)),
                 held=ds.select(slice(half, None)))
@@ -69,26 +69,26 @@ EXPECTED = {"floating": {"inverse_dynamics": 234, "ft": 172, "base_wrench": 234,
 @pytest.mark.parametrize("condition", ["floating", "fixed"])
 def test_icub_base_parameter_counts_and_structure(icub, condition):
     counts = {}
-    for name in BP.MEASUREMENT_SETS:
-        b = BP.base_parameters(icub, name, condition)
+    for name in base_parameters.MEASUREMENT_SETS:
+        b = base_parameters.base_parameters(icub, name, condition)
         counts[name] = b.n_base
         np.testing.assert_allclose(b.K[:, b.independent], np.eye(b.n_base), atol=1e-12)
         last, first_dropped = b.gap
         assert last > 1e-7 and first_dropped < 1e-12  # a clean rank decision
         # on fresh random states of the condition: Y = Y[:, idx] K and Y N = 0
-        s, a = BP.random_states(icub, 12, seed=99, condition=condition)
-        Y = BP.stacked_regressor(icub, s, a, BP.available_blocks(icub))
+        s, a = base_parameters.random_states(icub, 12, seed=99, condition=condition)
+        Y = base_parameters.stacked_regressor(icub, s, a, base_parameters.available_blocks(icub))
         sel = np.concatenate([np.arange(sl.start, sl.stop) for blk, sl in
-                              BP.block_rows(icub, BP.available_blocks(icub)).items() if blk in b.blocks])
+                              base_parameters.block_rows(icub, base_parameters.available_blocks(icub)).items() if blk in b.blocks])
         Y = Y[:, sel].reshape(-1, b.n_parameters)
         scale = np.abs(Y * b.scales).max()
         assert np.abs((Y - Y[:, b.independent] @ b.K) * b.scales).max() < 1e-9 * scale
         assert np.abs(Y @ b.null_space()).max() < 1e-9 * np.abs(Y).max()
     assert counts == EXPECTED[condition]
     # the F/T rows (from the base-wrench rows) against the derivative of the public F/T model
-    states = BP.random_states(icub, 2, seed=7, condition=condition)
-    Yft = _jit_vmap(BP.ft_regressor)(icub, *states)
-    Yad = _jit_vmap(BP.ft_regressor_autodiff)(icub, *states)
+    states = base_parameters.random_states(icub, 2, seed=7, condition=condition)
+    Yft = _jit_vmap(base_parameters.ft_regressor)(icub, *states)
+    Yad = _jit_vmap(base_parameters.ft_regressor_autodiff)(icub, *states)
     assert np.abs(np.asarray(Yft) - np.asarray(Yad)).max() < 1e-11 * np.abs(np.asarray(Yad)).max()
     # Ayusawa et al.: the base-link (base-wrench) equations identify what the whole body does
     assert counts["base_wrench"] == counts["inverse_dynamics"]
@@ -110,16 +110,16 @@ def test_base_parameters_of_small_models_match_theory(tmp_path):
     inertial = "<inertial pos='0.1 0.02 -0.03' mass='1.3' diaginertia='0.02 0.03 0.04'/>"
     # a pendulum about y through the body origin: only I_yy and the first moments in the x-z plane
     pend = _write(tmp_path, "pendulum", f"<body name='a'><joint name='j' type='hinge' axis='0 1 0'/>{inertial}</body>")
-    b = BP.base_parameters(pend, "joint_torques", "fixed", n_states=40)
+    b = base_parameters.base_parameters(pend, "joint_torques", "fixed", n_states=40)
     assert sorted(b.names()) == ["a.Iyy", "a.mcx", "a.mcz"]
     # two links, parallel y axes, the second hinge 0.3 m along x: six combinations (Khalil & Dombre),
     # among which I_yy1 + m_2 l^2 and m c_x1 + m_2 l
     two = _write(tmp_path, "double", f"<body name='a'><joint name='j1' type='hinge' axis='0 1 0'/>{inertial}"
                                      f"<body name='b' pos='0.3 0 0'><joint name='j2' type='hinge' axis='0 1 0'/>"
                                      f"{inertial}</body></body>")
-    b2 = BP.base_parameters(two, "joint_torques", "fixed", n_states=60)
+    b2 = base_parameters.base_parameters(two, "joint_torques", "fixed", n_states=60)
     assert b2.n_base == 6
-    names = BP.parameter_names(two)
+    names = base_parameters.parameter_names(two)
 
     def identifiable(combination):  # is the combination in the row space of K?
         v = np.zeros(len(names))
@@ -135,7 +135,7 @@ def test_base_parameters_of_small_models_match_theory(tmp_path):
         assert not identifiable(comb), comb
     # a free rigid body: its wrench (base_wrench) determines all ten parameters
     free = _write(tmp_path, "free", f"<body name='a'><freejoint/>{inertial}</body>")
-    assert BP.base_parameters(free, "base_wrench", "floating", n_states=40).n_base == 10
+    assert base_parameters.base_parameters(free, "base_wrench", "floating", n_states=40).n_base == 10
 
 
 # --- simulated data ------------------------------------------------------------------------------------------
@@ -147,8 +147,8 @@ def test_pole_plant_from_a_generated_mjcf_equals_the_urdf_one(tmp_path, cad):
 
     path = tmp_path / "icub.xml"
     path.write_text(generate(ROBOT, scene="flat"))
-    true = X.perturb_parameters(cad, seed=3)
-    plants = [X.pole_plant(ROBOT, true), X.pole_plant(str(path), true)]
+    true = excitation.perturb_parameters(cad, seed=3)
+    plants = [excitation.pole_plant(ROBOT, true), excitation.pole_plant(str(path), true)]
     out = []
     for p in plants:
         m = p.mj_model
@@ -160,17 +160,17 @@ def test_pole_plant_from_a_generated_mjcf_equals_the_urdf_one(tmp_path, cad):
     assert out[0][0] == out[1][0] == 32
     for a, b in zip(out[0][1:], out[1][1:]):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-    with pytest.raises(X.IdentificationError, match="free joint"):
+    with pytest.raises(excitation.IdentificationError, match="free joint"):
         fixed = tmp_path / "fixed.xml"
         fixed.write_text(generate(ROBOT, floating_base=False, scene="none"))
-        X.pole_plant(str(fixed))
+        excitation.pole_plant(str(fixed))
 
 
 def test_excitation_stays_within_limits_and_derivatives_match(icub):
-    lo, hi = BP.joint_limits(icub)
+    lo, hi = base_parameters.joint_limits(icub)
     t = np.linspace(0.0, 5.0, 5001)
     for seed in range(5):
-        ex = X.random_fourier_excitation(icub, seed=seed, margin=0.05, max_velocity=2.0, max_acceleration=20.0)
+        ex = excitation.random_fourier_excitation(icub, seed=seed, margin=0.05, max_velocity=2.0, max_acceleration=20.0)
         q, qd, qdd = ex.evaluate(t)
         assert np.all(q >= lo + 0.05 - 1e-12) and np.all(q <= hi - 0.05 + 1e-12)
         assert np.abs(qd).max() <= 2.0 + 1e-9 and np.abs(qdd).max() <= 20.0 + 1e-9
@@ -191,11 +191,11 @@ def test_simulated_dataset_agrees_with_mujoco_c(icub, sim):
         d.qpos[:], d.qvel[:] = ds.joint_positions[k][perm], ds.joint_velocities[k][perm]
         d.qacc[:] = ds.joint_accelerations[k][perm]
         mujoco.mj_inverse(m, d)
-        ft = E.ft_from_mujoco(fr, d)[order]
+        ft = estimation.ft_from_mujoco(fr, d)[order]
         assert np.abs(ft - ds.ft_measurements[k]).max() < 1e-9 * np.abs(ft).max()
         tau = d.qfrc_inverse + d.qfrc_passive  # rigid-body torques, without the joint damping
         assert np.abs(tau - ds.generalized_forces[k][6:][perm]).max() < 1e-9 * np.abs(tau).max()
-    lo, hi = BP.joint_limits(icub)
+    lo, hi = base_parameters.joint_limits(icub)
     assert np.all(ds.joint_positions >= lo) and np.all(ds.joint_positions <= hi)
     assert np.all(ds.base_velocity == 0) and np.ptp(ds.base_position, 0).max() == 0
 
@@ -211,7 +211,7 @@ def test_noise_free_recovery_of_base_parameters(icub, sim, prepared, cad, blocks
         data = I.prepare_dataset(icub, sim["train"].select(slice(0, 500)), blocks=blocks)
         stats = I.regressor_statistics(icub, data)
     assert data.condition == "fixed"
-    base = BP.base_parameters(icub, data.blocks, "fixed", data.base_pose)
+    base = base_parameters.base_parameters(icub, data.blocks, "fixed", data.base_pose)
     true_b = base.project(sim["true"])
     assert rel(base.project(cad), true_b) > 0.05  # the plant is far from CAD
     ls = I.fit_least_squares(stats, base)
@@ -230,7 +230,7 @@ def test_noise_free_recovery_of_base_parameters(icub, sim, prepared, cad, blocks
 def test_statistics_are_exact(icub, prepared, cad):
     """The QR statistic gives the whitened residual sum of squares of any parameters exactly."""
     data, stats = prepared
-    pi = X.perturb_parameters(cad, seed=7)
+    pi = excitation.perturb_parameters(cad, seed=7)
     res = (data.y - I.predict_measurements(icub, pi, data)) / data.row_std
     assert stats.loss(pi) == pytest.approx(float(np.sum(res ** 2)), rel=1e-9)
     assert stats.n_rows == data.n_samples * 74
@@ -260,12 +260,12 @@ def test_known_contact_wrenches_enter_as_offsets(icub, sim, cad):
             f, t = W[k, j, :3], W[k, j, 3:]
             d.xfrc_applied[b] = np.concatenate([f, t + np.cross(d.xpos[b] - d.xipos[b], f)])
         mujoco.mj_inverse(m, d)
-        ft[k] = E.ft_from_mujoco(fr, d)[order]
+        ft[k] = estimation.ft_from_mujoco(fr, d)[order]
     assert np.abs(ft - ds.ft_measurements).max() > 5.0  # the wrenches show in the readings
     with_w = dataclasses.replace(ds, ft_measurements=ft, generalized_forces=None, contact_frames=frames,
                                  contact_wrenches=W)
     data = I.prepare_dataset(icub, with_w)
-    base = BP.base_parameters(icub, ("ft",), "fixed", data.base_pose)
+    base = base_parameters.base_parameters(icub, ("ft",), "fixed", data.base_pose)
     ls = I.fit_least_squares(I.regressor_statistics(icub, data), base)
     assert rel(ls.pi_b, base.project(sim["true"])) < 1e-6
     ignored = I.prepare_dataset(icub, dataclasses.replace(with_w, contact_frames=None, contact_wrenches=None))
@@ -282,10 +282,10 @@ CONTACT_BODIES = ("l_foot", "r_foot", "l_forearm", "r_forearm")
 def _estimators(contacts):
     @jax.jit
     def f(r, s, a, ft):
-        est = E.estimate_external_wrenches(r, s, a, ft, contacts)
+        est = estimation.estimate_external_wrenches(r, s, a, ft, contacts)
         return dict(wrenches=est.wrenches, residuals=est.residuals,
-                    tau=E.estimate_joint_torques(r, s, a, ft, contacts), id=D.inverse_dynamics(r, s, a),
-                    ft=E.predict_ft(r, s, a), M=D.mass_matrix(r, s))
+                    tau=estimation.estimate_joint_torques(r, s, a, ft, contacts), id=dynamics.inverse_dynamics(r, s, a),
+                    ft=estimation.predict_ft(r, s, a), M=dynamics.mass_matrix(r, s))
 
     return f
 
@@ -306,15 +306,15 @@ def test_same_base_parameters_give_the_same_estimates(icub, cad):
     only the inverse-dynamics base parameters, or only the F/T ones, do not."""
     rng = np.random.default_rng(5)
     m = icub.mj_model
-    contacts = [E.Contact(b, tuple(m.body_ipos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b)]))
+    contacts = [estimation.Contact(b, tuple(m.body_ipos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b)]))
                 for b in CONTACT_BODIES]
     cases = [(random_state(icub, rng), jnp.asarray(rng.normal(size=icub.nv)), jnp.asarray(20 * rng.normal(size=(6, 6))))
              for _ in range(3)]
     ref = _outputs(icub, cad, cases, contacts)
-    scale = np.abs(cad).reshape(-1) + BP.parameter_scales(cad)
+    scale = np.abs(cad).reshape(-1) + base_parameters.parameter_scales(cad)
 
     def moved(name):
-        b = BP.base_parameters(icub, name, "floating")
+        b = base_parameters.base_parameters(icub, name, "floating")
         N = b.null_space()
         z = N @ rng.normal(size=N.shape[1])
         dz = z * 0.5 / np.max(np.abs(z) / scale)  # changes up to half of each parameter's size
@@ -375,7 +375,7 @@ def test_log_cholesky_round_trip_and_gradients(cad):
 
 def test_physical_fit_noise_free_is_optimal_and_consistent(icub, sim, prepared, cad):
     data, stats = prepared
-    base = BP.base_parameters(icub, data.blocks, "fixed", data.base_pose)
+    base = base_parameters.base_parameters(icub, data.blocks, "fixed", data.base_pose)
     true_b = base.project(sim["true"])
     fit = I.fit_physical(stats, cad, prior_weight=1.0)
     assert fit.converged and _independent_consistency(fit.parameters).all()
@@ -408,9 +408,9 @@ def test_noisy_fit_predicts_held_out_ft_at_the_noise_floor(icub, sim, cad, seed)
     trajectories, the F/T prediction error of the fitted models is within 10 % of the noise
     floor (the error of the plant's own parameters on the same noisy data), far below CAD's;
     the physically consistent fit is physical for every body."""
-    noise = X.NoiseModel()
-    train = X.add_noise(sim["train"], noise, seed=10 + seed)
-    held = X.add_noise(sim["held"], noise, seed=20 + seed)
+    noise = excitation.NoiseModel()
+    train = excitation.add_noise(sim["train"], noise, seed=10 + seed)
+    held = excitation.add_noise(sim["held"], noise, seed=20 + seed)
     fit = I.identify(icub, train, method="physical", blocks=("ft",), noise=noise)
     assert _independent_consistency(fit.parameters).all()
     assert fit.physical.converged and fit.gradient.converged
@@ -443,35 +443,35 @@ def test_command_line_and_load_robot(tmp_path, icub, sim, cad, capsys):
     assert I.main(["--data", str(path), "--robot", ROBOT, "--out", str(out)]) == 0
     assert "physically consistent" in capsys.readouterr().out
     doc = json.loads(out.read_text())
-    assert doc["robot"] == ROBOT and doc["format_version"] == PF.FORMAT_VERSION
-    assert set(doc["bodies"]) == set(icub.body_names) and set(doc["bodies"]["r_foot"]) == set(PF.PARAMETER_NAMES)
+    assert doc["robot"] == ROBOT and doc["format_version"] == parameter_file.FORMAT_VERSION
+    assert set(doc["bodies"]) == set(icub.body_names) and set(doc["bodies"]["r_foot"]) == set(parameter_file.PARAMETER_NAMES)
     assert doc["identification"]["n_base_parameters"] == EXPECTED["fixed"]["estimator"]
     robot = wbc_jax.load_robot(ROBOT, parameters=out)
     pi = np.asarray(robot.inertial_params)
     assert _independent_consistency(pi).all()
-    base = BP.base_parameters(icub, "estimator", "fixed", sim["plant"].base_pose)
+    base = base_parameters.base_parameters(icub, "estimator", "fixed", sim["plant"].base_pose)
     assert rel(base.project(pi), base.project(sim["true"])) < 1e-2
     # the loaded robot is what the estimator uses
     s = wbc_jax.RobotState.zero(robot)
-    assert not np.allclose(E.predict_ft(robot, s, jnp.zeros(robot.nv)), E.predict_ft(icub, s, jnp.zeros(icub.nv)))
+    assert not np.allclose(estimation.predict_ft(robot, s, jnp.zeros(robot.nv)), estimation.predict_ft(icub, s, jnp.zeros(icub.nv)))
     # a file for another robot is refused, and so is one with other bodies or non-physical values
     other = json.loads(out.read_text())
     other["robot"] = "iCubGazeboV2_6"
     (tmp_path / "other.json").write_text(json.dumps(other))
-    with pytest.raises(PF.RobotMismatchError, match="for robot 'iCubGazeboV2_6', not 'iCubGazeboV2_5'"):
+    with pytest.raises(parameter_file.RobotMismatchError, match="for robot 'iCubGazeboV2_6', not 'iCubGazeboV2_5'"):
         wbc_jax.load_robot(ROBOT, parameters=tmp_path / "other.json")
     fewer = json.loads(out.read_text())
     del fewer["bodies"]["l_hand"]
     (tmp_path / "fewer.json").write_text(json.dumps(fewer))
-    with pytest.raises(PF.RobotMismatchError, match="missing \\['l_hand'\\]"):
-        PF.load_inertial_parameters(tmp_path / "fewer.json", icub)
+    with pytest.raises(parameter_file.RobotMismatchError, match="missing \\['l_hand'\\]"):
+        parameter_file.load_inertial_parameters(tmp_path / "fewer.json", icub)
     bad = json.loads(out.read_text())
     bad["bodies"]["chest"]["m"] = -1.0
     (tmp_path / "bad.json").write_text(json.dumps(bad))
-    with pytest.raises(PF.InertialParameterFileError,
+    with pytest.raises(parameter_file.InertialParameterFileError,
                        match=r"physically inconsistent parameters for bodies \['chest'\]"):
-        PF.load_inertial_parameters(tmp_path / "bad.json", icub)
-    assert PF.load_inertial_parameters(tmp_path / "bad.json", icub, require_physical=False)[11, 0] == -1.0
+        parameter_file.load_inertial_parameters(tmp_path / "bad.json", icub)
+    assert parameter_file.load_inertial_parameters(tmp_path / "bad.json", icub, require_physical=False)[11, 0] == -1.0
     # bad input on the command line: status 2, a message, no output written
     bad_data = tmp_path / "bad.npz"
     np.savez(bad_data, time=np.arange(3.0))
@@ -551,7 +551,7 @@ def test_bad_datasets(tmp_path, icub, sim):
 
 def test_rank_deficient_excitation_is_refused(icub, sim):
     """Only the right arm moves: the legs' and left arm's base parameters are not excited."""
-    ex = X.random_fourier_excitation(icub, seed=3, joints=[j for j in icub.joint_names if j.startswith("r_")
+    ex = excitation.random_fourier_excitation(icub, seed=3, joints=[j for j in icub.joint_names if j.startswith("r_")
                                                            and any(k in j for k in ("shoulder", "elbow", "wrist"))])
     t = np.arange(400) * 0.01
     q, qd, qdd = ex.evaluate(t)

@@ -39,7 +39,7 @@ def test_rollout_traces_forward_and_controller_once(monkeypatch):
     from mujoco.mjx._src import forward as mjx_forward
 
     from experiments.double_support import setup
-    from wbc_jax.sim import loop as CL
+    from wbc_jax.sim import loop
 
     calls = {"forward": 0, "control": 0}
 
@@ -53,10 +53,10 @@ def test_rollout_traces_forward_and_controller_once(monkeypatch):
 
     monkeypatch.setattr(mjx_forward, "forward", counted("forward", mjx_forward.forward))  # as mjx.step calls it
     monkeypatch.setattr(mjx, "forward", counted("forward", mjx.forward))  # as the public function
-    monkeypatch.setattr(CL, "control", counted("control", CL.control))
+    monkeypatch.setattr(loop, "control", counted("control", loop.control))
     e = setup(duration=0.03)
-    cfg = CL.LoopConfig(duration=0.03, settle=0.0)
-    out = jax.eval_shape(lambda key: CL.rollout(e["robot"], e["plant"], e["params"], cfg, e["qpos0"], key,
+    cfg = loop.LoopConfig(duration=0.03, settle=0.0)
+    out = jax.eval_shape(lambda key: loop.rollout(e["robot"], e["plant"], e["params"], cfg, e["qpos0"], key,
                                                 sole_centres=e["centres"]), jax.random.PRNGKey(0))
     assert calls == {"forward": 1, "control": 2}
     assert out["t"].shape == (cfg.n_control,) == (3,) and out["qpos"].shape == (3, e["plant"].mjx_model.nq)

@@ -25,7 +25,7 @@ import wbc_jax
 from wbc_jax.sim import FAST_COMPILE_OPTIONS, LoopConfig, rollout
 from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
 from experiments.double_support import setup as ds_setup
-from wbc_jax import actuation as A
+from wbc_jax import actuation
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
@@ -37,7 +37,7 @@ def simulate_rows(duration=DURATION):
     e = ds_setup(duration=duration)
     cfg = LoopConfig(duration=duration, settle=0.0)
     robot = e["robot"]
-    tr = A.robot_transmission(robot)
+    tr = actuation.robot_transmission(robot)
     true = true_motor_coefficients(tr, seed=0, spread=0.3)
     act = make_motor_actuation(robot, e["plant"], cfg, true, true, sole_centres=e["centres"], qpos=e["qpos0"])
     nan = jnp.asarray(jnp.nan)
@@ -99,8 +99,8 @@ def test_true_coefficients_track_better_than_30_percent_off(loop):
     model, true = act.coeffs.scaled(0.7), act.true_coeffs
     thd = logs["qdot_sample"][1] @ Tinv.T
     tau_m = logs["tau"][1] @ T
-    ff = np.asarray(model.kt) * tau_m + np.asarray(A.friction_voltage(model, thd, act.gains.k_s))
-    open_loop = (ff - np.asarray(A.friction_voltage(true, thd, act.plant_k_s))) / np.asarray(true.kt) @ Tinv
+    ff = np.asarray(model.kt) * tau_m + np.asarray(actuation.friction_voltage(model, thd, act.gains.k_s))
+    open_loop = (ff - np.asarray(actuation.friction_voltage(true, thd, act.plant_k_s))) / np.asarray(true.kt) @ Tinv
     assert rms_off < _rms(open_loop[1:] - logs["tau"][1, 1:])
 
 
@@ -223,7 +223,7 @@ def test_fallbacks_keep_nan_away_from_the_plant(loop):
     # zero voltage: the plant torque is minus the true friction at the sampled velocity (eq. 3)
     Tinv = np.asarray(tr.T_inv)
     thd = logs["qdot_sample"][3, 1:] @ Tinv.T
-    fric = np.asarray(A.friction_voltage(act.true_coeffs, thd, act.plant_k_s))
+    fric = np.asarray(actuation.friction_voltage(act.true_coeffs, thd, act.plant_k_s))
     np.testing.assert_allclose(logs["tau_applied_at_sample"][3, 1:], (-fric / np.asarray(act.true_coeffs.kt)) @ Tinv,
                                rtol=0, atol=1e-9)
 
@@ -231,22 +231,22 @@ def test_fallbacks_keep_nan_away_from_the_plant(loop):
 def test_bad_parameter_files_are_refused_at_build_time(loop, tmp_path):
     robot, tr, plant, cfg = loop["robot"], loop["tr"], loop["plant"], loop["cfg"]
     c = loop["true"]
-    other = A.save_motor_parameters(tmp_path / "other.json", "iCubGenova04", tr, c)
-    with pytest.raises(A.RobotMismatchError, match="'iCubGenova04', not 'iCubGazeboV2_5'"):
+    other = actuation.save_motor_parameters(tmp_path / "other.json", "iCubGenova04", tr, c)
+    with pytest.raises(actuation.RobotMismatchError, match="'iCubGenova04', not 'iCubGazeboV2_5'"):
         make_motor_actuation(robot, plant, cfg, other)
     keep = [i for i, mname in enumerate(tr.motor_names) if mname not in ("l_knee", "0B4M0")]
-    partial = A.save_motor_parameters(tmp_path / "partial.json", robot, [tr.motor_names[i] for i in keep],
+    partial = actuation.save_motor_parameters(tmp_path / "partial.json", robot, [tr.motor_names[i] for i in keep],
                                       c.select(keep))
-    with pytest.raises(A.MissingMotorsError, match="2 of 32 motors.*l_knee.*0B4M0|2 of 32 motors.*0B4M0.*l_knee"):
+    with pytest.raises(actuation.MissingMotorsError, match="2 of 32 motors.*l_knee.*0B4M0|2 of 32 motors.*0B4M0.*l_knee"):
         make_motor_actuation(robot, plant, cfg, None, partial)  # as the plant's true coefficients too
-    with pytest.raises(A.MissingMotorsError):
+    with pytest.raises(actuation.MissingMotorsError):
         make_motor_actuation(robot, plant, cfg, partial)
-    with pytest.raises(A.ParameterFileError, match="32 motors"):
+    with pytest.raises(actuation.ParameterFileError, match="32 motors"):
         make_motor_actuation(robot, plant, cfg, c.select(keep))
     bad = dataclasses.replace(c, kt=c.kt.at[3].set(-1.0))
-    with pytest.raises(A.ParameterFileError, match="kt <= 0.*" + tr.motor_names[3]):
+    with pytest.raises(actuation.ParameterFileError, match="kt <= 0.*" + tr.motor_names[3]):
         make_motor_actuation(robot, plant, cfg, bad)
     # a good file loads to the same coefficients
-    good = A.save_motor_parameters(tmp_path / "good.json", robot, tr, c)
+    good = actuation.save_motor_parameters(tmp_path / "good.json", robot, tr, c)
     act = make_motor_actuation(robot, plant, cfg, good, c)
     np.testing.assert_allclose(np.asarray(act.coeffs.to_array()), np.asarray(c.to_array()), rtol=1e-15)

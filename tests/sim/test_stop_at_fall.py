@@ -18,7 +18,7 @@ import pytest
 
 from wbc_jax.errors import DesignError
 
-from experiments import sweep as S
+from experiments import sweep
 from experiments.sweep_loop import METRICS, PARAMETERS, rollout_inputs, rollout_logs, rollout_metrics
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
@@ -28,11 +28,11 @@ DURATION = 0.6
 
 
 def _design(stop):
-    d = dict(S.DEFAULT_DESIGN, dtype="float64", duration=DURATION, settle=0.05, actuation="ideal", size=2,
+    d = dict(sweep.DEFAULT_DESIGN, dtype="float64", duration=DURATION, settle=0.05, actuation="ideal", size=2,
              parameters={"push_impulse": list(PUSHES)}, fixed={"push_time": 0.02, "push_direction": 90.0})
     if stop:
         d["stop_at_fall"] = True
-    return S.normalize_design(d)
+    return sweep.normalize_design(d)
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +40,10 @@ def runs():
     from wbc_jax.sim import FAST_COMPILE_OPTIONS
 
     d_stop, d_full = _design(True), _design(False)
-    table = S.expand_design(d_stop)
+    table = sweep.expand_design(d_stop)
     P = {k: jnp.asarray(table[k]) for k in PARAMETERS}
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(d_stop["seed"]), i))(jnp.arange(2))
-    b_stop, b_full = S._base(d_stop), S._base(d_full)
+    b_stop, b_full = sweep._base(d_stop), sweep._base(d_full)
 
     def compiled(fn, base):
         f = jax.jit(jax.vmap(lambda p, k: fn(base, p, k)))
@@ -78,12 +78,12 @@ def _row(tree, r):
 
 
 def test_design_key_is_checked_and_absent_when_false():
-    assert "stop_at_fall" not in S.normalize_design(S.DEFAULT_DESIGN)  # older designs keep their hash
-    assert S.design_hash(S.normalize_design(dict(S.DEFAULT_DESIGN, stop_at_fall=False))) == \
-        S.design_hash(S.normalize_design(S.DEFAULT_DESIGN))
-    assert S.design_hash(_design(True)) != S.design_hash(_design(False))
+    assert "stop_at_fall" not in sweep.normalize_design(sweep.DEFAULT_DESIGN)  # older designs keep their hash
+    assert sweep.design_hash(sweep.normalize_design(dict(sweep.DEFAULT_DESIGN, stop_at_fall=False))) == \
+        sweep.design_hash(sweep.normalize_design(sweep.DEFAULT_DESIGN))
+    assert sweep.design_hash(_design(True)) != sweep.design_hash(_design(False))
     with pytest.raises(DesignError, match="stop_at_fall"):
-        S.normalize_design(dict(S.DEFAULT_DESIGN, stop_at_fall="yes"))
+        sweep.normalize_design(dict(sweep.DEFAULT_DESIGN, stop_at_fall="yes"))
 
 
 def test_parked_state_has_no_contact_and_no_constraint(runs):
@@ -134,11 +134,11 @@ def test_standing_rollout_is_unchanged_and_fallen_one_stops_at_its_fall(runs):
 
 def test_summary_counts_the_simulated_seconds(runs):
     cols = dict(runs["metrics"], index=np.arange(2))
-    sim = S.simulated_seconds(runs["d"], cols)
+    sim = sweep.simulated_seconds(runs["d"], cols)
     fall = PUSHES.index(16.0)
     np.testing.assert_allclose(sim, [runs["metrics"]["fall_time_s"][fall], DURATION] if fall == 0 else
                                [DURATION, runs["metrics"]["fall_time_s"][fall]])
-    np.testing.assert_allclose(S.simulated_seconds(_design(False), cols), [DURATION, DURATION])
+    np.testing.assert_allclose(sweep.simulated_seconds(_design(False), cols), [DURATION, DURATION])
 
 
 def test_mujoco_c_baseline_stops_at_the_fall(runs):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import wbc_jax
-from experiments import double_support as DS
-from wbc_jax import estimation as E
+from experiments import double_support
+from wbc_jax import estimation
 
 pytestmark = pytest.mark.slow
 
@@ -64,8 +64,8 @@ def test_wrench_estimation_matches_the_plant_contact_forces(talos):
     rng = np.random.default_rng(3)
     feet = talos.contacts_of_kind("foot")
     geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, c.geoms[0]) for c in feet]
-    contacts = [E.Contact(c.name, (0.0, 0.0, 0.0)) for c in feet]
-    est_fn = jax.jit(lambda s, a, ft: E.estimate_external_wrenches(talos, s, a, ft, contacts))
+    contacts = [estimation.Contact(c.name, (0.0, 0.0, 0.0)) for c in feet]
+    est_fn = jax.jit(lambda s, a, ft: estimation.estimate_external_wrenches(talos, s, a, ft, contacts))
     checked = 0
     for _ in range(3):
         d = mujoco.MjData(m)
@@ -77,7 +77,7 @@ def test_wrench_estimation_matches_the_plant_contact_forces(talos):
         state = wbc_jax.RobotState.from_mujoco(talos, d.qpos, d.qvel)
         R = np.asarray(state.base_rotation)
         nudot = np.concatenate([d.qacc[:3], R @ d.qacc[3:6], d.qacc[6:]])
-        est = est_fn(state, nudot, E.ft_from_mujoco(talos, d))
+        est = est_fn(state, nudot, estimation.ft_from_mujoco(talos, d))
         assert bool(est.valid) and not np.any(est.underdetermined)
         true = _sole_contact_wrenches(m, d, geoms)
         for k, c in enumerate(feet):
@@ -96,7 +96,7 @@ def test_double_support_closed_loop_holds_talos_and_tracks_the_com(talos):
     iCub's: TALOS stands on both feet while its CoM follows a lateral sinusoid, float64. It
     does not fall, its CoM follows the reference to a few millimetres, the feet's CoPs stay
     inside the soles and their forces inside the friction cones."""
-    e = DS.setup("talos", duration=1.6, com_amplitude=DS.scaled_com_amplitude(talos))
+    e = double_support.setup("talos", duration=1.6, com_amplitude=double_support.scaled_com_amplitude(talos))
     e["cfg"] = dataclasses.replace(e["cfg"], settle=0.3)
     cfg = e["cfg"]
     logs = jax.jit(lambda k: wbc_jax.sim.rollout(e["robot"], e["plant"], e["params"], cfg, e["qpos0"], k,
@@ -105,8 +105,8 @@ def test_double_support_closed_loop_holds_talos_and_tracks_the_com(talos):
     t = logs["t"]
     moving = t >= cfg.settle
     assert np.ptp(logs["com_des"][moving, 1]) > 0.02  # the reference moved by several cm
-    m, _ = DS.evaluate(logs, cfg, e["polygons"], e["robot"].joint_names)
-    m.update(DS.contact_quality(logs, e["polygons"], e["centres"], 1.0))
+    m, _ = double_support.evaluate(logs, cfg, e["polygons"], e["robot"].joint_names)
+    m.update(double_support.contact_quality(logs, e["polygons"], e["centres"], 1.0))
     assert not m["fell"]
     assert max(m["com_rms_error_m"]) < 5e-3
     assert m["min_cop_margin_m"] > 0.01
