@@ -115,6 +115,7 @@ print("float32 ok", err, errh)
 """
 
 
+@pytest.mark.slow
 def test_float32_without_x64():
     env = {"JAX_ENABLE_X64": "0", "JAX_PLATFORMS": "cpu"}
     import os

@@ -672,6 +672,7 @@ def test_float32_inputs_give_float32_outputs():
 # ----------------------------------------------------------------------------------------
 # gradients: finite differences on smooth functions, finite at the degenerate points
 # ----------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_check_grads_smooth_functions():
     """Forward and reverse mode against central differences (functions jitted: one compile each)."""
     rng = np.random.default_rng(21)

@@ -17,6 +17,8 @@ from experiments.counterexample_model import (CounterexampleParams, build_counte
                                    counterexample_xml)
 from wbc_jax.errors import ModelError, ShapeError
 
+pytestmark = pytest.mark.slow  # closed-loop simulations of the planar system
+
 G = 9.81
 # Parameter sets with h = l/2 and width 2h (the paper's choice): different sizes and mass splits.
 PAPER_SETS = [

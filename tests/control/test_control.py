@@ -615,6 +615,7 @@ def test_null_space_projector_is_a_projector_to_rounding_level_in_float32():
     check_grads(lambda x: pinv_and_projector(x, 1e-9), (a,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_float32_tsid_meets_its_hard_constraints_at_icub_states(icub, icub_states):
     """The float32 controller (what the GPU sweeps run) passes its own residual test at the
     iCub states and agrees with the float64 solution to float32 accuracy."""

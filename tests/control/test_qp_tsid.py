@@ -89,6 +89,7 @@ def test_sizes_are_documented():
     assert qp_tsid.qp_sizes(38, 32, (qp_tsid.SURFACE, qp_tsid.SURFACE, qp_tsid.POINT, qp_tsid.POINT)) == dict(n=62, p=30, m=108)
 
 
+@pytest.mark.slow
 def test_matches_reference_and_meets_every_constraint(setup):
     prob, rots, res, _ = _solve(setup)
     assert np.all(np.asarray(res.status) == QP.SOLVED)
@@ -111,6 +112,7 @@ def test_matches_reference_and_meets_every_constraint(setup):
             assert y0 + 0.005 - 1e-6 <= cop[1] <= y1 - 0.005 + 1e-6
 
 
+@pytest.mark.slow
 def test_active_torque_limits_match_reference_and_dense_rows(setup):
     """Torque limits tightened to 90 % of the four largest torques of each state's solution:
     they become active, and the solution (the torque rows treated as bounds on tau, the
@@ -170,6 +172,7 @@ def _internal_wrench_basis(points, com):
     return vt[6:].T
 
 
+@pytest.mark.slow
 def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
     """``internal_force_reg`` adds ``w_i ||N f||_W^2`` (unit contact weights: ``W = I``) with
     ``N`` the projector onto the wrenches of zero total force and moment: its Hessian term is
@@ -268,6 +271,7 @@ def test_bad_input_gives_flag_and_finite_fallback_torque(setup):
     assert np.all(np.asarray(out.nudot) == 0) and np.all(np.asarray(out.f) == 0)
 
 
+@pytest.mark.slow
 def test_torque_gradient_matches_finite_differences(setup):
     """d(w . tau)/d(mu, Hdot*) through the problem construction and the implicit QP gradient."""
     robot = setup["robot"]

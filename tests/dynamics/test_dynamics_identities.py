@@ -74,6 +74,7 @@ def test_kinetic_energy_rate_equals_power(icub, case):
     assert abs(float(rate - power)) < 1e-6 * max(1.0, abs(float(power)))
 
 
+@pytest.mark.slow
 def test_jacobian_derivative_matches_finite_difference(icub, case):
     s, _, _ = case
     dt = 1e-6
@@ -91,6 +92,7 @@ def test_centroidal_bias_matches_finite_difference(icub, case):
     assert_rel(r["hGdot_bias"], fd / (2 * dt), 1e-6)
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(icub, case):
     s, nudot, _ = case
     w = jnp.asarray(np.random.default_rng(5).normal(size=icub.nv))

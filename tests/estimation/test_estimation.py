@@ -70,6 +70,7 @@ def test_partition_has_the_seven_icub_subtrees(icub):
         assert c != p
 
 
+@pytest.mark.slow
 def test_recovers_applied_wrenches_torques_and_ft_readings(icub, plant):
     rng = np.random.default_rng(0)
     contacts = [com_contact(plant, b) for b in BODIES]
@@ -118,6 +119,7 @@ def test_force_and_force_norm_contacts(icub, plant):
     assert not np.any(est.underdetermined)
 
 
+@pytest.mark.slow
 def test_underdetermined_subtrees_get_min_norm_solution_and_flag(icub, plant):
     rng = np.random.default_rng(2)
     s = random_state(icub, rng)
