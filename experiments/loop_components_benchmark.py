@@ -11,7 +11,7 @@ at every batch size (``vmap``):
 * ``plant_step_warp``: the same step with MJX's MuJoCo Warp implementation (float32, needs
   ``warp-lang``; recorded as an error where it is missing);
 * ``control_step``: one controller step of the double-support experiment
-  (``wbc_jax.control.control``: model quantities, force distribution, prioritized
+  (``wbc_jax.control.Controller.step``: model quantities, force distribution, prioritized
   TSID);
 * ``svd_<rows>x<cols>_<algorithm>``: one thin SVD of the sizes the controller decomposes
   (TSID levels, force distribution) with each algorithm of ``jax.lax.linalg.SvdAlgorithm``
@@ -97,7 +97,7 @@ def run(args):
 
     import wbc_jax
     from wbc_jax.sim import LoopConfig, make_plant, plant_data, plant_for_worlds
-    from wbc_jax.control.controller import control, default_params
+    from wbc_jax.control.controller import Controller, ControllerState, Observation, default_params
     from wbc_jax.sim import warp_unavailable
     from wbc_jax.control import sole_polygons
     from wbc_jax import RobotState
@@ -124,6 +124,7 @@ def run(args):
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
     com0 = jnp.asarray(np.asarray(d0.subtree_com[1]), dtype)
     tau0 = jnp.zeros(robot.n_joints, dtype)
+    controller = Controller(robot, jnp.asarray(centres, dtype), jnp.zeros((2, 3), dtype), cfg)
 
     def plant_step(d):
         return mjx.step(m, d.replace(ctrl=tau0.astype(d.qpos.dtype)))
@@ -148,9 +149,8 @@ def run(args):
     def control_step(tau):
         # the state depends on the carried torques, so nothing is hoisted out of the scan
         state = state0.replace(joint_positions=state0.joint_positions + 1e-9 * tau)
-        out, _, _, _ = control(robot, jnp.asarray(centres, dtype), jnp.zeros((2, 3), dtype), params, cfg, state,
-                               jnp.asarray(0.5, dtype), jnp.asarray(2), com0, jnp.zeros(2, bool),
-                               state0.joint_positions)
+        out, _, _ = controller.step(params, ControllerState(jnp.asarray(2), com0, state0.joint_positions),
+                                    Observation(state, jnp.asarray(0.5, dtype), jnp.zeros(2, bool)))
         return out
 
     rng = np.random.default_rng(0)

@@ -62,10 +62,11 @@ def _median_time(fn, args, repeats):
 
 def tsid_problems(robot, feet, dtype, weights=None):
     """``(states, problem, build)`` of the benchmark's problems (module doc) for ``robot`` (of
-    ``dtype``): ``states(B, seed)`` a batch of random states, ``problem(state)`` the model
-    quantities and keyword arguments of :func:`wbc_jax.control.qp_tsid.build_qp_tsid`,
-    ``build(state)`` the :class:`~wbc_jax.control.qp_tsid.QPTSIDProblem`. ``weights``: a dict
-    of :class:`~wbc_jax.control.qp_tsid.QPTSIDWeights` fields that differ from the defaults."""
+    ``dtype``): ``states(B, seed)`` a batch of random states, ``problem(state)`` the arguments
+    ``(M, h, contacts, refs, limits, weights)`` of :func:`wbc_jax.control.qp_tsid.build_qp_tsid`,
+    ``build(state)`` the :class:`~wbc_jax.control.qp_tsid.QPTSIDProblem`. ``feet``: the two
+    foot contacts (``None``: the description's). ``weights``: a dict of
+    :class:`~wbc_jax.control.qp_tsid.QPTSIDWeights` fields that differ from the defaults."""
     import jax.numpy as jnp
 
     import wbc_jax
@@ -79,14 +80,13 @@ def tsid_problems(robot, feet, dtype, weights=None):
     tau_max = jnp.asarray(QT.torque_limits(robot), dtype)
     mass = float(total_mass(robot))
     f_grav = jnp.asarray([0, 0, -9.81 * mass, 0, 0, 0], dtype)
-    rect = jnp.asarray([[-0.06, 0.12, -0.045, 0.045]] * 2, dtype)  # a foot-sized rectangle
-    try:
-        from wbc_jax.contacts import sole_surface
+    from wbc_jax.contacts import sole_surface
+    from wbc_jax.control.controller import contact_frames
 
-        rect = jnp.asarray([[float(v[:, 0].min()), float(v[:, 0].max()), float(v[:, 1].min()), float(v[:, 1].max())]
-                            for v in (np.asarray(sole_surface(robot, s).vertices) for s in ("left", "right"))], dtype)
-    except Exception:  # a robot without the iCub's sole boxes: keep the generic rectangle
-        pass
+    feet = contact_frames(robot, "foot") if feet is None else tuple(feet)
+    # the sole rectangles about the contact sites (the description's foot boxes)
+    rect = jnp.asarray([[float(v[:, 0].min()), float(v[:, 0].max()), float(v[:, 1].min()), float(v[:, 1].max())]
+                        for v in (np.asarray(sole_surface(robot, f).vertices) for f in feet)], dtype)
 
     def states(B, seed=0):
         r = np.random.default_rng(seed)
@@ -100,22 +100,19 @@ def tsid_problems(robot, feet, dtype, weights=None):
     @full_float32_matmuls  # as the closed loop computes them (no TensorFloat-32 on GPUs)
     def problem(state):
         qq = controller_quantities(robot, state, feet)
-        Jc = jnp.concatenate([qq["J"][f] for f in feet])
-        Jdn = jnp.concatenate([qq["Jdot_nu"][f] for f in feet])
-        points = jnp.stack([qq["pose"][f][0] for f in feet])
-        rots = jnp.stack([qq["pose"][f][1] for f in feet])
         hdot = jnp.zeros(6, dtype).at[2].set(9.81 * mass)
-        kw = dict(kinds=(QT.SURFACE, QT.SURFACE), points=points, rotations=rots, rectangles=rect, com=qq["com"],
-                  f_grav=f_grav, hdot_star=hdot, qdd_star=-30.0 * (state.joint_positions - jnp.asarray(q_home, dtype)),
-                  tau_max=tau_max, mu=jnp.asarray(0.5, dtype), f_min=jnp.asarray(1.0, dtype),
-                  cop_margin=jnp.asarray(0.005, dtype))
-        if weights:
-            kw["weights"] = QT.QPTSIDWeights.create(dtype, **weights)
-        return qq["M"], qq["h"], Jc, Jdn, kw
+        contacts = QT.QPContacts(Jc=qq.J.reshape(-1, robot.nv), Jc_dot_nu=qq.Jdot_nu.reshape(-1),
+                                 active=jnp.ones(2, bool), kinds=(QT.SURFACE, QT.SURFACE), points=qq.position,
+                                 rotations=qq.rotation, rectangles=rect)
+        refs = QT.QPReferences(com=qq.com, f_grav=f_grav, hdot_star=hdot,
+                               qdd_star=-30.0 * (state.joint_positions - jnp.asarray(q_home, dtype)))
+        limits = QT.QPLimits(tau_max=tau_max, mu=jnp.asarray(0.5, dtype), f_min=jnp.asarray(1.0, dtype),
+                             cop_margin=jnp.asarray(0.005, dtype))
+        w = QT.QPTSIDWeights.create(dtype, **weights) if weights else None
+        return qq.M, qq.h, contacts, refs, limits, w
 
     def build(state):
-        M, h, Jc, Jdn, kw = problem(state)
-        return QT.build_qp_tsid(M, h, Jc, Jdn, jnp.ones(2, bool), n, **kw)
+        return QT.build_qp_tsid(*problem(state))
 
     return states, problem, build
 
@@ -123,7 +120,8 @@ def tsid_problems(robot, feet, dtype, weights=None):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name, URDF or generated MJCF path")
-    ap.add_argument("--feet", nargs=2, default=["l_sole_contact", "r_sole_contact"])
+    ap.add_argument("--feet", nargs=2, default=None,
+                    help="the two foot contacts (default: the robot description's foot contacts)")
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096])
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=20)
@@ -152,11 +150,10 @@ def main(argv=None):
     robot = wbc_jax.load_robot(args.robot).astype(dtype)
     n, nv = robot.n_joints, robot.nv
     sizes = QT.qp_sizes(nv, n, (QT.SURFACE, QT.SURFACE))
-    states, problem, build = tsid_problems(robot, tuple(args.feet), dtype)
+    states, problem, build = tsid_problems(robot, args.feet, dtype)
 
     def step(state, warm=None, iters=args.iters):
-        M, h, Jc, Jdn, kw = problem(state)
-        r = QT.qp_tsid(M, h, Jc, Jdn, jnp.ones(2, bool), n, warm=warm, iters=iters, **kw)
+        r = QT.qp_tsid(*problem(state), warm=warm, iters=iters)
         return r.tau, r.qp.status, r.used
 
     def solve_with(p, iters, warm=None, bounds=True):  # as in the controller: the torque-parametrized

@@ -39,7 +39,8 @@ from wbc_jax._jsonfile import write_report
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name, URDF or generated MJCF path")
-    ap.add_argument("--feet", nargs=2, default=["l_sole_contact", "r_sole_contact"])
+    ap.add_argument("--feet", nargs=2, default=None,
+                    help="the two foot contacts (default: the robot description's foot contacts)")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=None, help="default: the batch size (as in experiments.qp_benchmark)")
     ap.add_argument("--iters", type=int, default=30)
@@ -82,7 +83,7 @@ def main(argv=None):
     def problems(dtype):
         weights = {k: v for k, v in (("force_reg", args.force_reg), ("internal_force_reg", args.internal_force_reg))
                    if v is not None} or None
-        states, _, build = tsid_problems(robot64.astype(dtype), tuple(args.feet), dtype, weights)
+        states, _, build = tsid_problems(robot64.astype(dtype), args.feet, dtype, weights)
         return jax.jit(lambda s: jax.lax.map(build, s, batch_size=chunk))(states(args.batch, seed=seed))
 
     p64 = problems(jnp.float64)

@@ -861,7 +861,7 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     return summary
 
 
-SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "plant_diverged_rollouts",
+SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "joint_limits", "plant_diverged_rollouts",
          "rollouts_per_second", "stop_at_fall", "simulated_robot_seconds", "robot_seconds_per_wall_second", "run_s",
          "compile_s", "wall_s_last_run", "device", "n_devices", "jax", "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
 
@@ -949,6 +949,7 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
         code_version=man["code_version"], varied=varied,
         metrics_mean={k: float(np.nanmean(cols[k])) if np.any(np.isfinite(cols[k].astype(float))) else None
                       for k in METRICS},
+        joint_limits=joint_limit_breakdown(cols, _base(d)["robot"].joint_names) if "limit_joint" in cols else None,
         fragile=fragile, fragile_table=fragile_markdown(fragile, varied), design=d,
         parameters_doc={k: f"{v.doc} [{v.unit}]" for k, v in PARAMETERS.items()}, metrics_doc=METRICS)
     (store.out / "fragile.md").write_text(summary["fragile_table"] + "\n")
@@ -956,6 +957,37 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
         summary["plots"] = plot_maps(store.out, cols, varied)
     _atomic_json(store.out / "summary.json", summary)
     return summary
+
+
+def joint_limit_breakdown(cols, joint_names) -> dict:
+    """Which joints the rollouts put on a limit of their range: per joint (and limit side), the
+    rollouts whose longest time at a limit was that joint's (``longest``, ``longest_standing``:
+    among those that did not fall), the rollouts where it was the first to reach a limit
+    (``first``), and the mean time the longest-limited joint spent there (``mean_time_s``), most
+    frequent first; and ``standing_mean_joint_limit_s``, the mean ``joint_limit_s`` of the
+    rollouts that stay up."""
+    lj = np.asarray(cols["limit_joint"], int)
+    up = np.asarray(cols["limit_joint_upper"], bool)
+    fj = np.asarray(cols["first_limit_joint"], int)
+    fell = np.asarray(cols["fell"], bool)
+    t = np.asarray(cols["limit_joint_time_s"], float)
+    rows = {}
+    for k in np.unique(np.concatenate([lj[lj >= 0], fj[fj >= 0]])):
+        for side, sel_side in (("upper", up), ("lower", ~up)):
+            sel = (lj == k) & sel_side
+            if sel.any():
+                rows[f"{joint_names[k]} ({side})"] = dict(longest=int(sel.sum()), longest_standing=int((sel & ~fell).sum()),
+                                                          mean_time_s=float(t[sel].mean()))
+        first = int(np.sum(fj == k))
+        if first:
+            rows.setdefault(f"{joint_names[k]} (first)", {})["first"] = first
+    order = sorted(rows, key=lambda r: -max(rows[r].get("longest", 0), rows[r].get("first", 0)))
+    standing = ~fell
+    jl = np.asarray(cols["joint_limit_s"], float)
+    return dict(joints={r: rows[r] for r in order},
+                standing_rollouts=int(standing.sum()),
+                standing_with_a_joint_at_a_limit=int(np.sum(standing & (jl > 0))),
+                standing_mean_joint_limit_s=float(jl[standing].mean()) if standing.any() else None)
 
 
 def simulated_seconds(d, cols):

@@ -7,7 +7,7 @@ For the first ``R`` rollouts of a sweep design (:mod:`experiments.sweep`), one a
 other on the CPU: a ``mujoco.MjData`` of the plant (the rollout's friction, push as
 ``xfrc_applied`` on the base), stepped by ``mujoco.mj_step`` at ``sim_dt``; every control
 period the *same* controller as the batched loop (the whole-body controller
-:func:`wbc_jax.control.control` and, with the motor actuation, the F/T estimator and
+:meth:`wbc_jax.control.Controller.step` and, with the motor actuation, the F/T estimator and
 eq. 4 of :class:`wbc_jax.actuation.MotorActuation`, with the rollout's controller model,
 gains and F/T noise and bias) is called from Python with the NumPy state: one function
 ``jax.jit``-ed once (on the CPU) and reused for every period and rollout. The plant side of
@@ -36,13 +36,12 @@ def run_baseline(d, table, n_rollouts, log=print):
     import jax.numpy as jnp
     import mujoco
 
-    from wbc_jax.control import control
+    from wbc_jax.control import Controller, Observation
     from wbc_jax.sim import SKIN_THRESHOLD_N
     from experiments.sweep import _base
     from experiments.sweep_loop import PARAMETERS, apply_parameters
     from wbc_jax import RobotState
     from wbc_jax.control import fsm as FSM
-    from wbc_jax.dynamics import controller_quantities
 
     cpu = jax.devices("cpu")[0]
     n_rollouts = int(min(n_rollouts, d["size"]))
@@ -58,29 +57,30 @@ def run_baseline(d, table, n_rollouts, log=print):
             x = apply_parameters(base, p, key)
             robot = x["robot"]
             state0 = RobotState.from_mujoco(robot, jnp.asarray(base["qpos0"], dt), jnp.zeros(robot.nv, dt))
-            return dict(robot=robot, params=x["params"], act=x["actuation"], ft_bias=x["ft_bias"], key=x["key"],
-                        com0=controller_quantities(robot, state0, ())["com"])
+            ctl = Controller(robot, jnp.asarray(base["centres"], dt),
+                             jnp.asarray(base["arm_points"] if base.get("arm_points") is not None else np.zeros((2, 3)),
+                                         dt), cfg)
+            cstate0 = ctl.init(x["params"], Observation(state0, jnp.zeros((), dt), jnp.zeros(2, bool)))
+            return dict(ctl=ctl, params=x["params"], act=x["actuation"], ft_bias=x["ft_bias"], key=x["key"]), cstate0
 
-        def controller(c, qpos, qvel, ft_raw, skin, k, fsm_state, q_hold, act_carry, pre_qpos, pre_qvel, qacc):
-            robot, params, act = c["robot"], c["params"], c["act"]
+        def controller(c, qpos, qvel, ft_raw, skin, k, cstate, act_carry, pre_qpos, pre_qvel, qacc):
+            ctl, params, act = c["ctl"], c["params"], c["act"]
+            robot = ctl.robot
             t = k * cfg.control_dt
             state = RobotState.from_mujoco(robot, qpos, qvel)
             sub = jax.random.fold_in(c["key"], k)
             ft = ft_raw + params.ft_noise * jax.random.normal(sub, ft_raw.shape, dt) + c["ft_bias"]
-            centres = jnp.asarray(base["centres"], dt)
-            arm_pts = jnp.asarray(base["arm_points"] if base.get("arm_points") is not None else np.zeros((2, 3)), dt)
-            tau, fsm_state, q_hold, _ = control(robot, centres, arm_pts, params, cfg, state, t, fsm_state,
-                                                   c["com0"], skin, q_hold)
+            tau, cstate, _ = ctl.step(params, cstate, Observation(state, jnp.asarray(t, dt), skin, ft))
             tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)
             if act is None:
-                return tau, fsm_state, q_hold, act_carry
-            a = FSM.active_tasks(fsm_state)
+                return tau, cstate, act_carry
+            a = FSM.active_tasks(cstate.fsm)
             st = RobotState.from_mujoco(robot, pre_qpos, pre_qvel)
             nudot = jnp.concatenate([qacc[:3], st.base_rotation @ qacc[3:6], qacc[6:]])
             obs = dict(state=state, ft=ft, arm_active=jnp.stack([a.left_arm, a.right_arm]), sample_state=st,
                        sample_nudot=nudot)
             V, act_carry, _ = act.command(robot, act_carry, tau, obs, k, cfg)
-            return V, fsm_state, q_hold, act_carry
+            return V, cstate, act_carry
 
         prep_fn = jax.jit(prepare)
         ctrl_fn = jax.jit(controller)
@@ -104,8 +104,6 @@ def run_baseline(d, table, n_rollouts, log=print):
             data.qpos[:] = base["qpos0"]
             mujoco.mj_forward(m, data)
             robot = base["robot"]
-            fsm_state = np.asarray(FSM.S1)
-            q_hold = np.asarray(base["qpos0"][7:], dt)
             if sampled:
                 state0 = RobotState.from_mujoco(robot, jnp.asarray(data.qpos, dt), jnp.asarray(data.qvel, dt))
                 act_carry = base["actuation"].init(robot, state0)
@@ -140,8 +138,8 @@ def run_baseline(d, table, n_rollouts, log=print):
             h0, fell = None, False
             if r == 0:  # compile once (timed apart)
                 t0 = time.perf_counter()
-                c0 = prep_fn(p, key)
-                out = ctrl_fn(c0, data.qpos, data.qvel, sense(), skin_flags(), 0, fsm_state, q_hold, act_carry,
+                c0, cstate = prep_fn(p, key)
+                out = ctrl_fn(c0, data.qpos, data.qvel, sense(), skin_flags(), 0, cstate, act_carry,
                               pre_qpos, pre_qvel, data.qacc)
                 # a second call with the first's outputs: their types (e.g. the FSM state's integer
                 # width) are those of every later call, so nothing compiles in the timed loop
@@ -152,11 +150,10 @@ def run_baseline(d, table, n_rollouts, log=print):
                 compile_s = time.perf_counter() - t0
             t0 = time.perf_counter()
             niter = []  # constraint-solver iterations of every plant step
-            c = prep_fn(p, key)
+            c, cstate = prep_fn(p, key)
             for k in range(cfg.n_control):
-                cmd, fsm_state, q_hold, act_carry = ctrl_fn(c, data.qpos, data.qvel, sense(), skin_flags(), k,
-                                                            fsm_state, q_hold, act_carry, pre_qpos, pre_qvel,
-                                                            data.qacc)
+                cmd, cstate, act_carry = ctrl_fn(c, data.qpos, data.qvel, sense(), skin_flags(), k, cstate, act_carry,
+                                                 pre_qpos, pre_qvel, data.qacc)
                 cmd = np.asarray(cmd)
                 for _ in range(cfg.substeps):
                     on = push_t <= data.time < push_t + push_d

@@ -111,6 +111,12 @@ METRICS = {
     "max_posture_error_rad": "largest |q - q_des| of any joint over the evaluation window",
     "joint_limit_s": "time with a joint within 1e-3 rad of a limit of its range (the joint limit's contact forces are "
                      "outside the controller's model), whole run",
+    "limit_joint": "the joint (index in the robot's joint order; -1: none) that spent the longest time within 1e-3 rad "
+                   "of a limit of its range, whole run",
+    "limit_joint_upper": "whether that time was at the joint's upper limit (false: lower, or no joint)",
+    "limit_joint_time_s": "the time that joint spent at that limit",
+    "first_limit_joint": "the first joint to come within 1e-3 rad of a limit (-1: none; the lowest index on a tie)",
+    "first_limit_time_s": "when it did (NaN: never)",
     "plant_overflow": "(warp plant) a plant step ran out of contact or constraint slots, so the rollout's physics are "
                       "not valid (never for the jax plant, whose slots are static); such a rollout is no success",
     "plant_diverged": "the plant's state (qpos) became non-finite: the simulation diverged, the metrics after it are "
@@ -345,6 +351,11 @@ class MetricsReducer:
     joint_range: jax.Array = None  # (n, 2) of :func:`experiments.double_support.joint_ranges`; None: no joint-limit metric (0)
     stops: bool = False  # the design's stop_at_fall: ``halted`` once fallen (see ``rollout``'s ``reducer``)
 
+    @property
+    def n_joints(self) -> int:
+        """The joints whose limit times are kept (1 placeholder without ``joint_range``)."""
+        return 1 if self.joint_range is None else int(self.joint_range.shape[0])
+
     def halted(self, a):
         """Traced: whether the rollout has fallen by the last reduced control period."""
         return ~jnp.isnan(a["fall_time"])
@@ -355,7 +366,9 @@ class MetricsReducer:
         return dict(k=jnp.zeros((), jnp.int32), h0=z, fall_time=jnp.asarray(jnp.nan, self.dtype),
                     com_sq=jnp.zeros(3, self.dtype), n_win=z, margin=jnp.full(2, inf), cone=-inf, fn_min=inf,
                     sat=z, trk_sq=z, est_sq=z, tsid=z, arm_first=jnp.full(2, inf), arm_err=-inf, post_sq=z,
-                    post_max=z, at_limit=z, overflow=jnp.zeros((), bool), diverged=jnp.zeros((), bool))
+                    post_max=z, at_limit=z, overflow=jnp.zeros((), bool), diverged=jnp.zeros((), bool),
+                    limit_t=jnp.zeros((2, self.n_joints), self.dtype), first_joint=jnp.asarray(-1, jnp.int32),
+                    first_time=jnp.asarray(jnp.nan, self.dtype))
 
     def update(self, a, log):
         cfg = self.cfg
@@ -378,9 +391,13 @@ class MetricsReducer:
         est = jnp.sum((log["tau_hat"] - log["tau_applied_at_sample"]) ** 2) / n if "tau_hat" in log else 0.0
         dq = log["q"] - log["q_des"]
         at_limit = jnp.zeros((), bool)
+        at_joint = jnp.zeros((2, self.n_joints), bool)  # (lower, upper) x joints
         if self.joint_range is not None:
             lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
-            at_limit = jnp.any((log["q"] <= lo + JOINT_LIMIT_TOL) | (log["q"] >= hi - JOINT_LIMIT_TOL))
+            at_joint = jnp.stack([log["q"] <= lo + JOINT_LIMIT_TOL, log["q"] >= hi - JOINT_LIMIT_TOL])
+            at_limit = jnp.any(at_joint)
+        hit = jnp.any(at_joint, 0)
+        new_first = (a["first_joint"] < 0) & at_limit
         out = dict(a, k=a["k"] + 1, h0=h0, fall_time=fall_time, com_sq=a["com_sq"] + wf * err ** 2,
                    n_win=a["n_win"] + wf, margin=jnp.minimum(a["margin"], margin),
                    cone=jnp.maximum(a["cone"], jnp.max(ft - self.mu * fn)), fn_min=jnp.minimum(a["fn_min"], fn.min()),
@@ -389,6 +406,9 @@ class MetricsReducer:
                    post_sq=a["post_sq"] + wf * jnp.mean(dq ** 2),
                    post_max=jnp.maximum(a["post_max"], jnp.where(win, jnp.max(jnp.abs(dq)), 0.0)),
                    at_limit=a["at_limit"] + at_limit.astype(self.dtype) * cfg.control_dt,
+                   limit_t=a["limit_t"] + at_joint.astype(self.dtype) * cfg.control_dt,
+                   first_joint=jnp.where(new_first, jnp.argmax(hit).astype(jnp.int32), a["first_joint"]),
+                   first_time=jnp.where(new_first, t, a["first_time"]),
                    overflow=a["overflow"] | jnp.asarray(log.get("plant_overflow", False)),
                    diverged=a["diverged"] | ~jnp.all(jnp.isfinite(log["qpos"] if "qpos" in log else h)))
         if cfg.arms:
@@ -411,6 +431,8 @@ class MetricsReducer:
         k = jnp.maximum(a["k"], 1).astype(self.dtype)
         tsid_all = a["tsid"] >= k
         tsid_frac = jnp.where(tsid_all, jnp.asarray(1.0, self.dtype), a["tsid"] / k)
+        worst = jnp.argmax(a["limit_t"].reshape(-1))  # (lower, upper) x joints, flattened
+        any_limit = jnp.max(a["limit_t"]) > 0
         return dict(success=(~fell) & (margin > 0) & tsid_all & (a["at_limit"] == 0) & ~a["overflow"] & ~a["diverged"],
                     fell=fell,
                     fall_time_s=a["fall_time"],
@@ -422,8 +444,11 @@ class MetricsReducer:
                     torque_saturation_s=a["sat"], torque_tracking_rms_Nm=jnp.sqrt(a["trk_sq"] / n_win),
                     estimator_error_rms_Nm=(jnp.sqrt(a["est_sq"] / n_win) if self.v_max is not None else nan),
                     tsid_ok_fraction=tsid_frac, posture_rms_error_rad=jnp.sqrt(a["post_sq"] / n_win),
-                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"], plant_overflow=a["overflow"],
-                    plant_diverged=a["diverged"])
+                    max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"],
+                    limit_joint=jnp.where(any_limit, worst % self.n_joints, -1).astype(jnp.int32),
+                    limit_joint_upper=any_limit & (worst >= self.n_joints),
+                    limit_joint_time_s=jnp.max(a["limit_t"]), first_limit_joint=a["first_joint"],
+                    first_limit_time_s=a["first_time"], plant_overflow=a["overflow"], plant_diverged=a["diverged"])
 
 
 def rollout_inputs(base: dict, p: dict, key):

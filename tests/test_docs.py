@@ -212,6 +212,7 @@ def test_readme_example_runs():
     blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(encoding="utf-8"), re.S)
     assert len(blocks) == 1, f"expected one Python example in the README, found {len(blocks)}"
     check = ("\nimport numpy as _np\nassert tau.shape == (8, robot.n_joints) and _np.all(_np.isfinite(tau))\n"
+             "assert _np.all(_np.asarray(log.tsid_ok))\n"
              "assert M.shape == (robot.nv, robot.nv) and est.wrenches.shape == (2, 6)\nprint('README example ok')\n")
     r = subprocess.run([sys.executable, "-c", blocks[0] + check], capture_output=True, text=True, cwd=ROOT,
                        timeout=600)

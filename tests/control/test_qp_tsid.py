@@ -45,17 +45,17 @@ def make_setup(robot):
 
     def build(state, hdot, qdd, mu, f_min, active, jdn_shift, copy_contact, cop_margin, weights=None):
         q = controller_quantities(robot, state, FEET)
-        Jc = jnp.concatenate([q["J"][f] for f in FEET])
-        Jdn = jnp.concatenate([q["Jdot_nu"][f] for f in FEET])
+        Jc = q.J.reshape(-1, robot.nv)
+        Jdn = q.Jdot_nu.reshape(-1)
         # optionally make contact 0 a copy of contact 1 with another Jdot nu (contradictory)
         Jc = jnp.where(copy_contact, jnp.concatenate([Jc[6:], Jc[6:]]), Jc)
         Jdn = jnp.where(copy_contact, jnp.concatenate([Jdn[6:] + jdn_shift, Jdn[6:]]), Jdn)
-        points = jnp.stack([q["pose"][f][0] for f in FEET])
-        rots = jnp.stack([q["pose"][f][1] for f in FEET])
-        return qp_tsid.build_qp_tsid(q["M"], q["h"], Jc, Jdn, active, n, kinds=(qp_tsid.SURFACE, qp_tsid.SURFACE), points=points,
-                                rotations=rots, rectangles=rect, com=q["com"], f_grav=f_grav, hdot_star=hdot,
-                                qdd_star=qdd, tau_max=tau_max, mu=mu, f_min=f_min, cop_margin=cop_margin,
-                                weights=weights), rots
+        points, rots = q.position, q.rotation
+        contacts = qp_tsid.QPContacts(Jc=Jc, Jc_dot_nu=Jdn, active=active, kinds=(qp_tsid.SURFACE, qp_tsid.SURFACE),
+                                      points=points, rotations=rots, rectangles=rect)
+        refs = qp_tsid.QPReferences(com=q.com, f_grav=f_grav, hdot_star=hdot, qdd_star=qdd)
+        limits = qp_tsid.QPLimits(tau_max=tau_max, mu=mu, f_min=f_min, cop_margin=cop_margin)
+        return qp_tsid.build_qp_tsid(q.M, q.h, contacts, refs, limits, weights), rots
 
     build_batch = jax.jit(jax.vmap(build))
     rng = np.random.default_rng(42)
@@ -191,8 +191,8 @@ def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
     P = np.asarray(withi.H - base.H)
     assert np.max(np.abs(P[:, :38])) == 0 and np.max(np.abs(P[:, :, :38])) == 0
     for k in range(N_STATES):
-        pts = np.stack([np.asarray(q["pose"][f][0][k]) for f in FEET])
-        Q = _internal_wrench_basis(pts, np.asarray(q["com"][k]))
+        pts = np.asarray(q.position[k])
+        Q = _internal_wrench_basis(pts, np.asarray(q.com[k]))
         np.testing.assert_allclose(P[k, 38:, 38:], w_i * Q @ Q.T, atol=1e-9)
     one = [a if i != 5 else jnp.asarray(np.tile([True, False], (N_STATES, 1))) for i, a in enumerate(args)]
     d1 = build(*one, qp_tsid.QPTSIDWeights.create(dtype, internal_force_reg=w_i))[0].H - build(
@@ -207,8 +207,8 @@ def test_internal_force_weight_acts_on_the_feet_internal_wrench_only(setup):
         f = np.asarray(res.f)
         ks = []
         for k in range(N_STATES):
-            pts = np.stack([np.asarray(q["pose"][ft][0][k]) for ft in FEET])
-            Q = _internal_wrench_basis(pts, np.asarray(q["com"][k]))
+            pts = np.asarray(q.position[k])
+            Q = _internal_wrench_basis(pts, np.asarray(q.com[k]))
             ks.append(np.linalg.norm(Q.T @ f[k]))
         internal.append(np.asarray(ks))
     # (the cones, CoP bounds and f_min keep most of it at these random momentum rates)
@@ -303,20 +303,24 @@ def test_torque_gradient_matches_finite_differences(setup):
 
 
 def test_closed_loop_qp_carry_and_sole_rectangles(setup):
-    """The closed loop's QP carry has the solver's shapes; the sole rectangles relative to the
-    inscribed-circle centres contain those centres and match the sole boxes."""
-    import dataclasses
-
-    from wbc_jax.sim import LoopConfig
-    from wbc_jax.control.controller import initial_hold, sole_rectangles
+    """The controller's initial state holds the posture and, with the QP controller, a cold
+    start of the solver's shapes; the sole rectangles relative to the inscribed-circle centres
+    contain those centres and match the sole boxes."""
+    from wbc_jax.control import Controller, ControllerConfig, ControllerKind, Observation, default_params
+    from wbc_jax.control.controller import sole_rectangles
     from wbc_jax.control import sole_polygons
 
     robot = setup["robot"]
-    q0 = jnp.zeros(robot.n_joints)
-    assert initial_hold(robot, LoopConfig(), q0) is q0
+    state = setup["states"][0]
+    obs = Observation(state, jnp.zeros(()), jnp.zeros(2, bool))
+    params = default_params(robot, np.asarray(state.joint_positions))
+    cs = Controller.create(robot).init(params, obs)
+    assert cs.warm is None and int(cs.fsm) == 1 and np.array_equal(cs.q_hold, state.joint_positions)
+    np.testing.assert_allclose(cs.com0, controller_quantities(robot, state).com, rtol=0, atol=0)
     for arms, (n, m) in ((False, (50, 98)), (True, (62, 108))):
-        hold, warm = initial_hold(robot, dataclasses.replace(LoopConfig(), controller="qp", arms=arms), q0)
-        assert hold is q0 and warm.x.shape == (n,) and warm.z.shape == (m,) and not np.any(np.asarray(warm.z))
+        cs = Controller.create(robot, ControllerConfig(controller=ControllerKind.QP, arms=arms)).init(params, obs)
+        assert np.array_equal(cs.q_hold, state.joint_positions)
+        assert cs.warm.x.shape == (n,) and cs.warm.z.shape == (m,) and not np.any(np.asarray(cs.warm.z))
     polys, centres = sole_polygons(robot)
     rect = np.asarray(sole_rectangles(robot, jnp.asarray(centres)))
     for k in range(2):

@@ -515,6 +515,8 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
 
     good, bad, diverged = run(-1), run(70), run(-1, nan_step=90)
     assert bool(good["success"]) and float(good["tsid_ok_fraction"]) == 1.0
+    assert int(good["limit_joint"]) == -1 and int(good["first_limit_joint"]) == -1
+    assert np.isnan(float(good["first_limit_time_s"])) and float(good["limit_joint_time_s"]) == 0.0
     assert not bool(good["plant_diverged"]) and not bool(bad["plant_diverged"])
     # one non-finite plant state: flagged, no success, although nothing else failed
     assert bool(diverged["plant_diverged"]) and not bool(diverged["success"]) and not bool(diverged["fell"])
@@ -541,6 +543,7 @@ def test_reducer_windows_follow_the_experiments(arms):
     com_err, q_err = rng.normal(size=(T, 3)) * 1e-3, rng.normal(size=(T, 3)) * 1e-2
     q = q_err.copy()
     q[25, 1] = 1.0  # at the upper limit for one step
+    q[27:, 2] = -1.0  # at the lower limit for the last three steps
     acc = red.init()
     for k in range(T):
         log = dict(t=t[k], base_height=jnp.asarray(0.6), com=jnp.asarray(com_err[k]), com_des=jnp.zeros(3),
@@ -556,5 +559,9 @@ def test_reducer_windows_follow_the_experiments(arms):
     e = q[win] - 0.0
     np.testing.assert_allclose(out["posture_rms_error_rad"], np.sqrt(np.mean(e ** 2)), rtol=1e-12)
     np.testing.assert_allclose(out["max_posture_error_rad"], np.max(np.abs(e)), rtol=1e-12)
-    assert float(out["joint_limit_s"]) == pytest.approx(cfg.control_dt) and not bool(out["success"])
+    assert float(out["joint_limit_s"]) == pytest.approx(4 * cfg.control_dt) and not bool(out["success"])
+    # which joint: the longest at a limit is joint 2 (lower, 3 steps); the first was joint 1 at step 25
+    assert int(out["limit_joint"]) == 2 and not bool(out["limit_joint_upper"])
+    assert float(out["limit_joint_time_s"]) == pytest.approx(3 * cfg.control_dt)
+    assert int(out["first_limit_joint"]) == 1 and float(out["first_limit_time_s"]) == pytest.approx(t[25])
     assert float(out["min_cop_margin_m"]) == pytest.approx(0.03)

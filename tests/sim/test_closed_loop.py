@@ -161,7 +161,8 @@ def test_qp_joint_limit_bounds_come_from_the_model_ranges_shrunk_by_the_margin(r
     loop has the ``2 n`` extra rows."""
     import jax.numpy as jnp
 
-    from wbc_jax.control.controller import JOINT_LIMIT_MARGIN, _joint_acc_bounds, initial_hold, joint_ranges
+    from wbc_jax.control.controller import (JOINT_LIMIT_MARGIN, Controller, Observation, _joint_acc_bounds,
+                                            default_params, joint_ranges)
     from wbc_jax.sim import LoopConfig
 
     m, names = robot.mj_model, list(robot.joint_names)
@@ -183,6 +184,8 @@ def test_qp_joint_limit_bounds_come_from_the_model_ranges_shrunk_by_the_margin(r
     land_lo = q + qd * T + 0.5 * a_lo * T * T
     np.testing.assert_allclose(land_lo[a_lo < a_hi], lo[a_lo < a_hi], atol=1e-12)
     n = len(names)
-    _, w0 = initial_hold(robot, LoopConfig(controller="qp"), jnp.zeros(n))
-    _, w1 = initial_hold(robot, LoopConfig(controller="qp", qp_joint_limits=T), jnp.zeros(n))
+    obs = Observation(state, jnp.zeros(()), jnp.zeros(2, bool))
+    params = default_params(robot, q)
+    w0 = Controller.create(robot, LoopConfig(controller="qp")).init(params, obs).warm
+    w1 = Controller.create(robot, LoopConfig(controller="qp", qp_joint_limits=T)).init(params, obs).warm
     assert w1.z.shape[0] == w0.z.shape[0] + 2 * n

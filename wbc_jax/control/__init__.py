@@ -13,10 +13,12 @@
   point, fixed iteration count, warm start, solved/infeasible/iteration-limit/bad-input status).
 * :mod:`~wbc_jax.control.qp_tsid`: the TSID with friction cones, CoP, unilaterality and torque
   limits as hard constraints, one QP per control step (import the module).
-* :mod:`~wbc_jax.control.controller`: the whole-body controller, one control period in one
-  call (:func:`control`, :class:`ControllerConfig`, :class:`ControllerParams`,
-  :func:`default_params`), for any robot whose description has two feet (and two hands for
-  the four-contact task set).
+* :mod:`~wbc_jax.control.controller`: the whole-body controller of any robot whose
+  description has two feet (and two hands for the four-contact task set):
+  :class:`Controller` (``init``, ``step``: one control period per call) with its static
+  :class:`ControllerConfig`, traced :class:`ControllerParams` (:func:`default_params`), its
+  input :class:`Observation`, memory :class:`ControllerState` and output
+  :class:`ControllerLog`.
 
 Every function is written for one robot, has no ``jit`` inside, branches on traced values
 only through ``jnp.where``; batch with ``jax.vmap`` and compile with ``jax.jit``. Numerical
@@ -36,5 +38,6 @@ from wbc_jax.control.distribution import (DistributionResult, centroidal_wrench_
 from wbc_jax.control.tsid import TSIDResult, prioritized_tsid  # noqa: E402,F401
 from wbc_jax.control.fsm import (ALL_STATES, CONTACT_ORDER, S1, S2, S3, S4, S5, ActiveTasks,  # noqa: E402,F401
                                  active_tasks, check_task_set, contact_mask, fsm_step)
-from wbc_jax.control.controller import (ControllerConfig, ControllerKind, ControllerParams, control,  # noqa: E402,F401
-                                        default_params, initial_hold, sole_polygons)
+from wbc_jax.control.controller import (Controller, ControllerConfig, ControllerKind, ControllerLog,  # noqa: E402,F401
+                                        ControllerParams, ControllerState, Observation, default_params,
+                                        sole_polygons)

@@ -85,6 +85,7 @@ stays ``False``, ``used`` is ``True``).
 from __future__ import annotations
 
 import dataclasses
+import enum
 from typing import Any, NamedTuple, Sequence
 
 import jax
@@ -97,11 +98,86 @@ from wbc_jax.control.distribution import centroidal_wrench_map
 from wbc_jax.contacts import rectangle_wrench_cone, pyramid_mu
 from wbc_jax.errors import ShapeError
 
-__all__ = ["QPTSIDWeights", "QPTSIDResult", "QPTSIDProblem", "qp_tsid", "build_qp_tsid", "solve_qp_tsid",
+__all__ = ["ContactKind", "QPContacts", "QPReferences", "QPLimits", "QPTSIDWeights", "QPTSIDResult",
+           "QPTSIDProblem", "qp_tsid", "build_qp_tsid", "solve_qp_tsid",
            "torque_limits", "joint_limit_acceleration_bounds",
            "qp_sizes", "SURFACE", "POINT"]
 
-SURFACE, POINT = "surface", "point"
+class ContactKind(str, enum.Enum):
+    """A QP-TSID contact: a support *surface* (a foot's rectangle: wrench cone, CoP) or a
+    *point* (a hand on a table: force only)."""
+
+    SURFACE = "surface"
+    POINT = "point"
+
+
+SURFACE, POINT = ContactKind.SURFACE, ContactKind.POINT
+
+
+@dataclasses.dataclass(frozen=True)
+class QPContacts:
+    """The contacts of one QP-TSID problem (``m`` contacts; a registered pytree, ``kinds``
+    static).
+
+    ``Jc`` (6m, nv), ``Jc_dot_nu`` (6m,): the contact points' Jacobians and bias accelerations
+    (``[linear; angular]``, world axes). ``active`` (m,) bool (traced). ``kinds``: a
+    :class:`ContactKind` per contact. ``points`` (m, 3) the contact points (world);
+    ``rotations`` (m, 3, 3) the contact axes ``R_k`` (z: the surface normal, into the robot; a
+    point contact's normal is ``R_k[:, 2]``). ``rectangles`` (m, 4) ``(x_min, x_max, y_min,
+    y_max)`` of each surface contact's support rectangle in its contact axes, relative to the
+    contact point (ignored for points). ``weights`` (6m,) the diagonal of ``W_k`` in contact
+    axes (``None``: ones). ``wrench_des`` (6m,) the desired wrenches ``w_d`` of the point
+    contacts (world axes; surface entries ignored; ``None``: zero).
+    """
+
+    Jc: Any
+    Jc_dot_nu: Any
+    active: Any
+    kinds: tuple
+    points: Any
+    rotations: Any
+    rectangles: Any
+    weights: Any = None
+    wrench_des: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class QPReferences:
+    """The task references of one QP-TSID problem (a registered pytree).
+
+    ``com`` (3,). ``f_grav`` (6,) the gravity wrench on the robot at its CoM, ``[m g; 0]`` with
+    ``g`` the gravity *vector* (``robot.mjx_model.opt.gravity``, e.g. ``(0, 0, -9.81)``): its
+    third entry is ``-m 9.81``. ``hdot_star`` (6,) the momentum-rate reference (eq. 13).
+    ``qdd_star`` (n,) the postural reference (eq. 12); its length is the number of joints.
+    """
+
+    com: Any
+    f_grav: Any
+    hdot_star: Any
+    qdd_star: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class QPLimits:
+    """The hard limits of one QP-TSID problem (a registered pytree; every field traced).
+
+    ``tau_max`` (n,) joint torque limits (``inf``: unlimited; :func:`torque_limits`). ``mu``
+    () the friction coefficient. ``f_min`` () the minimum normal force of an active contact.
+    ``cop_margin`` () the distance the CoP keeps from the rectangle borders.
+    ``joint_acc_bounds``: optional ``(lo (n,), hi (n,))`` on ``qddot``
+    (:func:`joint_limit_acceleration_bounds`).
+    """
+
+    tau_max: Any
+    mu: Any
+    f_min: Any = 0.0
+    cop_margin: Any = 0.0
+    joint_acc_bounds: Any = None
+
+
+for _cls, _static in ((QPContacts, ["kinds"]), (QPReferences, []), (QPLimits, [])):
+    jax.tree_util.register_dataclass(_cls, data_fields=[f.name for f in dataclasses.fields(_cls)
+                                                        if f.name not in _static], meta_fields=_static)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,15 +301,15 @@ class QPTSIDProblem(NamedTuple):
 
 
 @full_float32_matmuls
-def qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, warm: QP.QPWarmStart | None = None, iters: int = 30,
-            **kw) -> QPTSIDResult:
+def qp_tsid(M, h, contacts: QPContacts, refs: QPReferences, limits: QPLimits, weights: QPTSIDWeights | None = None,
+            tasks: Sequence = (), *, warm: QP.QPWarmStart | None = None, iters: int = 30) -> QPTSIDResult:
     """Joint torques of the inequality-constrained TSID (module doc), for one robot.
 
     The arguments are those of :func:`build_qp_tsid`, plus ``warm`` (an optional
     :class:`wbc_jax.control.qp.QPWarmStart`, e.g. the previous step's ``result.qp.warm``) and
     ``iters`` (static interior-point iterations).
     """
-    prob = build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints, **kw)
+    prob = build_qp_tsid(M, h, contacts, refs, limits, weights, tasks)
     return solve_qp_tsid(prob, jnp.asarray(M).shape[0], warm=warm, iters=iters)
 
 
@@ -273,33 +349,29 @@ def solve_qp_tsid(prob: QPTSIDProblem, nv: int, warm=None, iters: int = 30) -> Q
 
 
 @full_float32_matmuls
-def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence[str], points, rotations, rectangles,
-                  com, f_grav, hdot_star, qdd_star, tau_max, mu, f_min=0.0, cop_margin=0.0, contact_weights=None,
-                  wrench_des=None, weights: QPTSIDWeights | None = None, tasks: Sequence = (),
-                  joint_acc_bounds=None) -> QPTSIDProblem:
+def build_qp_tsid(M, h, contacts: QPContacts, refs: QPReferences, limits: QPLimits,
+                  weights: QPTSIDWeights | None = None, tasks: Sequence = ()) -> QPTSIDProblem:
     """The QP of the inequality-constrained TSID (module doc), for one robot.
 
     Args:
-      M: (nv, nv). h: (nv,). Jc: (6m, nv), Jc_dot_nu: (6m,) (contact points, world axes).
-      active: (m,) bool (traced). n_joints: static ``n``.
-      kinds: static, ``"surface"`` or ``"point"`` for each contact.
-      points: (m, 3) contact points (world). rotations: (m, 3, 3) contact axes ``R_k``
-        (z: the surface normal, into the robot; a point contact's normal is ``R_k[:, 2]``).
-      rectangles: (m, 4) ``(x_min, x_max, y_min, y_max)`` of each surface contact's support
-        rectangle in its contact axes, relative to the contact point (ignored for points).
-      com: (3,). f_grav: (6,) the gravity wrench on the robot at its CoM, ``[m g; 0]`` with ``g`` the
-        gravity *vector* (``robot.mjx_model.opt.gravity``, e.g. ``(0, 0, -9.81)``): its third entry is
-        ``-m 9.81``, not ``+m 9.81``. hdot_star: (6,) eq. 13.
-      qdd_star: (n,) the postural reference (eq. 12). tau_max: (n,) (``inf``: unlimited).
-      mu: () friction coefficient. f_min: () minimum normal force. cop_margin: () distance
-        kept from the rectangle borders.
-      contact_weights: (6m,) the diagonal of ``W_k`` in contact axes (default ones).
-      wrench_des: (6m,) desired wrenches ``w_d`` of the point contacts (world axes; surface
-        entries ignored; default zero).
+      M: (nv, nv). h: (nv,).
+      contacts: :class:`QPContacts` (Jacobians, activity, kinds, geometry, weights).
+      refs: :class:`QPReferences` (CoM, gravity wrench, ``Hdot*``, ``qddot*``).
+      limits: :class:`QPLimits` (torques, friction, minimum normal force, CoP margin, joint
+        accelerations).
       weights: :class:`QPTSIDWeights` (default ones of :meth:`QPTSIDWeights.create`).
       tasks: extra ``(J (r, nv), rhs (r,), weight ())`` motion tasks.
-      joint_acc_bounds: optional ``(lo (n,), hi (n,))`` on ``qddot``.
     """
+    if not isinstance(contacts, QPContacts) or not isinstance(refs, QPReferences) or not isinstance(limits, QPLimits):
+        raise ShapeError(f"qp_tsid: contacts, refs and limits must be QPContacts, QPReferences and QPLimits, got "
+                         f"{type(contacts).__name__}, {type(refs).__name__}, {type(limits).__name__}")
+    Jc, Jc_dot_nu, active, kinds = contacts.Jc, contacts.Jc_dot_nu, contacts.active, contacts.kinds
+    points, rotations, rectangles = contacts.points, contacts.rotations, contacts.rectangles
+    contact_weights, wrench_des = contacts.weights, contacts.wrench_des
+    com, f_grav, hdot_star, qdd_star = refs.com, refs.f_grav, refs.hdot_star, refs.qdd_star
+    tau_max, mu, f_min, cop_margin = limits.tau_max, limits.mu, limits.f_min, limits.cop_margin
+    joint_acc_bounds = limits.joint_acc_bounds
+    n_joints = jnp.shape(qdd_star)[-1]
     M, h, Jc, Jdn = (jnp.asarray(a) for a in (M, h, Jc, Jc_dot_nu))
     dtype = jnp.result_type(M, h, Jc, Jdn)
     nv = M.shape[0]
@@ -312,7 +384,8 @@ def build_qp_tsid(M, h, Jc, Jc_dot_nu, active, n_joints: int, *, kinds: Sequence
                          f"and {nc} contacts")
     for k in kinds:
         if k not in (SURFACE, POINT):
-            raise ShapeError(f"qp_tsid: contact kind must be {SURFACE!r} or {POINT!r}, got {k!r}")
+            raise ShapeError(f"qp_tsid: contact kind must be one of {[c.value for c in ContactKind]}, got {k!r}")
+    kinds = tuple(ContactKind(k) for k in kinds)
     if weights is None:
         weights = QPTSIDWeights.create(dtype)
     cast = lambda a: jnp.asarray(a).astype(dtype)  # noqa: E731

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
 from wbc_jax.dynamics import _stages as S
 from wbc_jax.dynamics.centroidal import _com, _shift_rows
 from wbc_jax.dynamics.frames import _frame_bias_acceleration, _frame_jacobian
 from wbc_jax.dynamics.rigid_body import _mass_matrix, _rne
+from wbc_jax.errors import UnknownNameError
 
 
 def whole_body_bundle(robot, state, frames=None):
@@ -23,21 +29,73 @@ def whole_body_bundle(robot, state, frames=None):
     return out
 
 
-def controller_quantities(robot, state, frames):
-    """Everything the whole-body controller reads from the model, from one pass of the stages:
-    ``dict(M, h, com, momentum, A_G, J: {frame: (6, nv)}, Jdot_nu: {frame: (6,)},
-    pose: {frame: (position (3,), rotation (3, 3))})``."""
+@dataclasses.dataclass(frozen=True)
+class FrameQuantities:
+    """One frame's part of :class:`ControllerQuantities`: ``J`` (6, nv) its Jacobian and
+    ``Jdot_nu`` (6,) its bias acceleration (mixed representation, ``[linear; angular]``, world
+    axes), ``position`` (3,) and ``rotation`` (3, 3) its pose in the world."""
+
+    J: jax.Array
+    Jdot_nu: jax.Array
+    position: jax.Array
+    rotation: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerQuantities:
+    """Everything the whole-body controller reads from the model at one state (a registered
+    pytree; ``frames`` is static).
+
+    ``M`` (nv, nv) the mass matrix, ``h`` (nv,) the bias forces, ``com`` (3,) the centre of
+    mass, ``A_G`` (6, nv) the centroidal momentum matrix, ``momentum`` (6,) ``A_G nu``
+    (``[linear; angular]`` about the CoM). Per frame of ``frames`` (in that order), stacked:
+    ``J`` (k, 6, nv), ``Jdot_nu`` (k, 6), ``position`` (k, 3), ``rotation`` (k, 3, 3); one
+    frame's by name with :meth:`frame`.
+    """
+
+    M: jax.Array
+    h: jax.Array
+    com: jax.Array
+    A_G: jax.Array
+    momentum: jax.Array
+    J: jax.Array
+    Jdot_nu: jax.Array
+    position: jax.Array
+    rotation: jax.Array
+    frames: tuple = ()
+
+    def frame(self, name: str) -> FrameQuantities:
+        """The quantities of frame ``name`` (``UnknownNameError`` if it was not asked for)."""
+        if name not in self.frames:
+            raise UnknownNameError("frame of these controller quantities", name, self.frames)
+        k = self.frames.index(name)
+        return FrameQuantities(self.J[k], self.Jdot_nu[k], self.position[k], self.rotation[k])
+
+
+jax.tree_util.register_dataclass(ControllerQuantities, data_fields=[f.name for f in dataclasses.fields(
+    ControllerQuantities) if f.name != "frames"], meta_fields=["frames"])
+
+
+def controller_quantities(robot, state, frames=()) -> ControllerQuantities:
+    """Everything the whole-body controller reads from the model (:class:`ControllerQuantities`),
+    from one pass of the stages, with the Jacobians, bias accelerations and poses of
+    ``frames``."""
     robot.require_floating_base("controller_quantities")
+    frames = tuple(frames)
     st = S.stages(robot, state)
     M = _mass_matrix(robot, st)
     com = _com(robot, st)
     A = _shift_rows(robot, st, com, M[:6])
-    out = {"M": M, "h": _rne(robot, st), "com": com, "A_G": A, "momentum": A @ state.generalized_velocity(),
-           "J": {}, "Jdot_nu": {}, "pose": {}}
+    nv = M.shape[0]
+    J, Jdn, pos, rot = [], [], [], []
     for f in frames:
         fid = robot.frame_id(f)
-        pos, rot, _ = S.point_kinematics(robot, st, fid)
-        out["J"][f] = _frame_jacobian(robot, st, fid)
-        out["Jdot_nu"][f] = _frame_bias_acceleration(robot, st, fid)
-        out["pose"][f] = (pos, rot)
-    return out
+        p, r, _ = S.point_kinematics(robot, st, fid)
+        J.append(_frame_jacobian(robot, st, fid))
+        Jdn.append(_frame_bias_acceleration(robot, st, fid))
+        pos.append(p)
+        rot.append(r)
+    stack = lambda xs, shape: jnp.stack(xs) if xs else jnp.zeros((0,) + shape, M.dtype)  # noqa: E731
+    return ControllerQuantities(M=M, h=_rne(robot, st), com=com, A_G=A, momentum=A @ state.generalized_velocity(),
+                                J=stack(J, (6, nv)), Jdot_nu=stack(Jdn, (6,)), position=stack(pos, (3,)),
+                                rotation=stack(rot, (3, 3)), frames=frames)

@@ -202,7 +202,6 @@ class KinematicTree:
                 q_index=qi if (has_h or has_s) else None, free=free))
 
         # joint dofs (one per hinge/slide), in dof order
-        nb = 6 if floating else 0
         jdofs = [(int(m.jnt_dofadr[j]), j) for j in range(m.njnt) if int(m.jnt_type[j]) != int(J.mjJNT_FREE)]
         jdofs.sort()
         node_of_joint = {j: n for n, j in enumerate(node_joint) if j >= 0}

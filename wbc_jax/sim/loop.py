@@ -1,5 +1,5 @@
 """Closed-loop rollouts: the plant (MJX or MuJoCo Warp) at ``sim_dt``, the whole-body
-controller (:func:`wbc_jax.control.control`) at ``control_dt``, an actuation layer between
+controller (:class:`wbc_jax.control.Controller`) at ``control_dt``, an actuation layer between
 them, as one ``lax.scan``.
 
 * **Plant** (:mod:`wbc_jax.sim.plant`): MJX stepping a generated scene at ``sim_dt`` (1 kHz by
@@ -31,7 +31,7 @@ from mujoco import mjx
 from wbc_jax._precision import full_float32_matmuls
 from wbc_jax.actuation.layer import IdealActuation, ideal_actuation
 from wbc_jax.control import fsm as FSM
-from wbc_jax.control.controller import ControllerConfig, ControllerParams, control, initial_hold
+from wbc_jax.control.controller import Controller, ControllerConfig, ControllerParams, Observation
 from wbc_jax.dynamics import controller_quantities
 from wbc_jax.progress import scan_tick
 from wbc_jax.robot.state import RobotState
@@ -112,9 +112,10 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     d0 = jax.tree_util.tree_map(lambda x: x.astype(fdt) if jnp.issubdtype(x.dtype, jnp.floating) else x,
                                 plant_data(plant)).replace(qpos=jnp.asarray(qpos0, fdt))
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
-    com0 = controller_quantities(robot, state0, ())["com"]
-    sole_centres = jnp.asarray(sole_centres if sole_centres is not None else np.zeros((2, 3)), com0.dtype)
-    arm_points = jnp.asarray(arm_points if arm_points is not None else np.zeros((2, 3)), com0.dtype)
+    dtype = jax.eval_shape(lambda: controller_quantities(robot, state0, ()).com).dtype  # the controller's precision
+    sole_centres = jnp.asarray(sole_centres if sole_centres is not None else np.zeros((2, 3)), dtype)
+    arm_points = jnp.asarray(arm_points if arm_points is not None else np.zeros((2, 3)), dtype)
+    controller = Controller(robot, sole_centres, arm_points, _controller_config(cfg))
     groups = [(g,) for g in plant.foot_geoms] + (list(plant.arm_geoms) if cfg.arms else [])
     nj = robot.n_joints
     frozen = ("qpos", "qvel", "act", "time", "qacc_warmstart")  # what mjx.step's integration writes
@@ -168,23 +169,23 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     def controller_period(d, ctl, pre, k):
         """Sensing, control and actuation command of control period ``k``, from the plant data
         ``d`` at its start; the controller's half of the period's log."""
-        fsm_state, q_hold, key, act_carry = ctl
+        cstate, key, act_carry = ctl
         key, sub = jax.random.split(key)
-        t = jnp.asarray(k * cfg.control_dt, com0.dtype)  # the model's precision also under jax_enable_x64
+        t = jnp.asarray(k * cfg.control_dt, dtype)  # the model's precision also under jax_enable_x64
         tau_at_sample = joint_torque(d)
         state, ft, skin = sense(robot, plant, d, sub, params.ft_noise)
         if ft_bias is not None:
             ft = ft + ft_bias
-        tau, fsm_state, q_hold, log = control(robot, sole_centres, arm_points, params, cfg, state, t, fsm_state, com0,
-                                              skin, q_hold)
+        tau, cstate, clog = controller.step(params, cstate, Observation(state, t, skin, ft))
         tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)  # never NaN to the plant
-        act = FSM.active_tasks(fsm_state)
+        act = FSM.active_tasks(cstate.fsm)
         obs = dict(state=state, ft=ft, arm_active=jnp.stack([act.left_arm, act.right_arm]))
         if sampled:
             obs = observe(d, pre, obs)
         command, act_carry, act_log = actuation.command(robot, act_carry, tau, obs, k, cfg)
+        log = clog.as_dict()
         log.update(t=t, tau=tau, q=state.joint_positions, skin=skin, tau_applied_at_sample=tau_at_sample, **act_log)
-        return (fsm_state, q_hold, key, act_carry), command, log
+        return (cstate, key, act_carry), command, log
 
     # Iteration i of the scan runs the plant steps of period i - 1 with the command carried from
     # iteration i - 1, then the controller of period i on the data they leave. Iteration 0's plant
@@ -206,8 +207,8 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
 
     pre0 = (d0.qpos, d0.qvel) if sampled else ()
     acc0 = reducer.init() if reducer is not None else ()
-    ctl0 = (jnp.asarray(FSM.S1, jnp.int32), initial_hold(robot, cfg, state0.joint_positions), key,
-            actuation.init(robot, state0))
+    cstate0 = controller.init(params, Observation(state0, jnp.zeros((), dtype), jnp.zeros(2, bool)))
+    ctl0 = (cstate0, key, actuation.init(robot, state0))
     # the command and the controller's log of a period, as zeros of their shapes
     _, command0, pending0 = jax.tree_util.tree_map(
         lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(controller_period, d0, ctl0, pre0, 0))
@@ -216,6 +217,11 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     if reducer is not None:
         return reducer.finalize(carry[4])
     return jax.tree_util.tree_map(lambda x: x[1:], logs)
+
+
+def _controller_config(cfg: ControllerConfig) -> ControllerConfig:
+    """The controller's part of a :class:`LoopConfig`."""
+    return ControllerConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ControllerConfig)})
 
 
 # XLA:CPU options for short horizons, where compilation dominates: backend optimizations off
