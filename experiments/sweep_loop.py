@@ -27,25 +27,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from wbc_jax.sim.sweep import Parameter
+
 from experiments.double_support import JOINT_LIMIT_TOL, joint_ranges
 from wbc_jax.control import MomentumGains
-
-
-class Parameter(NamedTuple):
-    default: object  # a number, or the name of another parameter whose value it takes
-    unit: str
-    doc: str
-    low: float = -np.inf  # valid range (inclusive unless strict)
-    high: float = np.inf
-    strict_low: bool = False
-    needs: str = ""  # "motor" (motor actuation) or "arms" (four contacts)
 
 
 PARAMETERS = {

@@ -72,7 +72,9 @@ def test_default_design_and_grid_counts():
     t = sweep.expand_design(d)
     assert len(t["index"]) == 4096 and len(np.unique(np.stack([t[k] for k in d["parameters"]], 1), axis=0)) == 4096
     np.testing.assert_allclose(t["ft_noise_torque"], 0.1 * t["ft_noise"])
-    assert sweep._factor_counts(12, 3) == [3, 2, 2] and sweep._factor_counts(7, 2) == [7, 1]
+    from wbc_jax.sim.sweep import factor_counts
+
+    assert factor_counts(12, 3) == [3, 2, 2] and factor_counts(7, 2) == [7, 1]
     # a four-contact design holds the CoM, as the experiment does, unless it asks for the sinusoid
     fc = sweep.normalize_design({"experiment": "four_contacts", "parameters": {"table_height": [0.0, 0.01]}}, size=2)
     assert sweep.expand_design(fc)["com_amplitude"].tolist() == [0.0, 0.0] and list(fc["parameters"]) == ["table_height"]
@@ -257,10 +259,22 @@ def _check_metrics_against_full_logs(ref, logs_fn, r):
     at = np.any((logs["q"] <= lo + 1e-3) | (logs["q"] >= hi - 1e-3), -1)
     assert got["joint_limit_s"] == pytest.approx(at.sum() * cfg.control_dt, abs=1e-12)
     assert (got["joint_limit_s"] > 0) == bool(post["joints_at_limit"])
+    # which joint: the longest at a limit (per joint and side) and the first, from the logs
+    per = np.concatenate([(logs["q"] <= lo + 1e-3).sum(0), (logs["q"] >= hi - 1e-3).sum(0)]) * cfg.control_dt
+    n = len(lo)
+    if per.max() > 0:
+        assert got["limit_joint"] == per.argmax() % n and got["limit_joint_upper"] == (per.argmax() >= n)
+        assert got["limit_joint_time_s"] == pytest.approx(per.max(), abs=1e-9)
+        k0 = int(np.argmax(at))
+        hit = (logs["q"][k0] <= lo + 1e-3) | (logs["q"][k0] >= hi - 1e-3)
+        assert got["first_limit_joint"] == int(np.argmax(hit)) and got["first_limit_time_s"] == pytest.approx(logs["t"][k0])
+    else:
+        assert got["limit_joint"] == -1 and got["first_limit_joint"] == -1 and np.isnan(got["first_limit_time_s"])
     assert got["success"] == (not got["fell"] and got["min_cop_margin_m"] > 0 and got["tsid_ok_fraction"] == 1.0
                               and got["joint_limit_s"] == 0 and not got["plant_overflow"] and not got["plant_diverged"])
     assert not got["plant_overflow"]  # the jax plant's slots are static
-    assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error")]))
+    assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error",
+                                                                     "first_limit_time_s")]))
     assert np.isnan(got["fall_time_s"]) == (not got["fell"]) and np.isnan(got["arm_force_rel_error"])
 
 

@@ -5,7 +5,9 @@
 * :mod:`~wbc_jax.sim.sensors`: what the controller sees (encoders and base state, F/T readings
   with noise, skin flags);
 * :mod:`~wbc_jax.sim.loop`: :class:`LoopConfig` and :func:`rollout`, the plant and the
-  whole-body controller (:func:`wbc_jax.control.control`) in one ``lax.scan``.
+  whole-body controller (:class:`wbc_jax.control.Controller`) in one ``lax.scan``;
+* :mod:`~wbc_jax.sim.sweep`: the batched sweep engine (designs, resumable chunks on disk,
+  devices and hosts; import the module).
 """
 
 from wbc_jax.sim.plant import (PLANT_IMPLS, Plant, contact_wrenches, feet_only_contacts, make_plant,  # noqa: F401
