@@ -71,6 +71,7 @@ def identify_models(robot_name, robot, true, samples, seed, out: Path, trajector
     per = int(np.ceil(samples / trajectories))
     ex = [X.random_fourier_excitation(robot, seed=seed * 1000 + k) for k in range(trajectories + held_out)]
     t0 = time.perf_counter()
+    ex = X.within_torque_limits(plant, ex, per * dt)
     ds = X.simulate_excitation(plant, ex, per * dt, record_every)
     _log(f"simulated {ds.n_samples} samples in {time.perf_counter() - t0:.1f} s")
     noise = X.NoiseModel()

@@ -199,6 +199,7 @@ def run(samples=10000, trajectories=10, held_out=2, blocks=("ft",), seed=0, reco
     ex = [X.random_fourier_excitation(robot, seed=seed * 1000 + k) for k in range(trajectories + held_out)]
     if simulator == "mjx":
         _log(f"simulating {len(ex)} trajectories of {duration:.1f} s in MJX")
+        ex = X.within_torque_limits(plant, ex, duration)
         ds, t_sim = _timed(X.simulate_excitation, plant, ex, duration, record_every)
     elif simulator == "prescribed":
         _log(f"inverse dynamics (MuJoCo C) along {len(ex)} prescribed trajectories of {duration:.1f} s")

@@ -56,7 +56,7 @@ from identification.base_parameters import IdentificationError, joint_limits
 from identification.noise import NoiseModel
 
 __all__ = ["FourierExcitation", "random_fourier_excitation", "perturb_parameters", "PolePlant", "pole_plant",
-           "simulate_excitation", "NoiseModel", "add_noise"]
+           "within_torque_limits", "simulate_excitation", "NoiseModel", "add_noise"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,6 +329,45 @@ def _id_fn():
     return jax.jit(jax.vmap(inverse_dynamics, in_axes=(None, 0, 0)))
 
 
+def _over_torque_limits(plant: PolePlant, tau_ff) -> list:
+    """``"excitation k, joint: |tau| T > limit L N m"`` for every trajectory and joint of
+    ``tau_ff`` (B, T, n) above the plant's actuator limits (:func:`wbc_jax.control.qp_tsid.torque_limits`)."""
+    from wbc_jax.control.qp_tsid import torque_limits
+
+    lim = torque_limits(plant.fixed_robot)
+    peak = np.abs(tau_ff).max(1)  # (B, n)
+    return [f"excitation {k}, {plant.fixed_robot.joint_names[j]}: |tau| {peak[k, j]:.1f} > limit {lim[j]:g} N m"
+            for k, j in zip(*np.nonzero(peak > lim))]
+
+
+def within_torque_limits(plant: PolePlant, excitations, duration, shrink=0.8, max_rounds=20) -> list:
+    """The excitations, each joint's harmonics of a trajectory shrunk by ``shrink`` (offsets
+    kept) until the CAD model's feed-forward torque of :func:`simulate_excitation` over
+    ``duration`` stays within the plant's actuator limits (the real robot's motors: its torque
+    limits of the description); an excitation already within them is returned unchanged.
+    ``IdentificationError`` if ``max_rounds`` do not suffice."""
+    ex = list(excitations)
+    fixed = plant.fixed_robot
+    order = [ex[0].joint_names.index(j) for j in fixed.joint_names]
+    back = [fixed.joint_names.index(j) for j in ex[0].joint_names]
+    from wbc_jax.control.qp_tsid import torque_limits
+
+    lim = torque_limits(fixed)
+    t = np.arange(int(round(duration / float(plant.mj_model.opt.timestep)))) * float(plant.mj_model.opt.timestep)
+    ff = _feedforward_fn(plant)
+    for _ in range(max_rounds):
+        refs = [e.evaluate(t) for e in ex]
+        qr, qdr, qddr = (jnp.asarray(np.stack([r[i][:, order] for r in refs])) for i in range(3))
+        peak = np.abs(np.asarray(ff(qr, qdr, qddr))).max(1)[:, back]  # (B, n) in the excitations' order
+        over = peak > np.asarray(lim)[back]
+        if not over.any():
+            return ex
+        ex = [dataclasses.replace(e, a=np.where(o[:, None], shrink * e.a, e.a), b=np.where(o[:, None], shrink * e.b, e.b))
+              for e, o in zip(ex, over)]
+    raise IdentificationError(f"within_torque_limits: the excitations still exceed the torque limits after {max_rounds} "
+                              f"rounds: {_over_torque_limits(plant, np.asarray(ff(qr, qdr, qddr)))[:4]}")
+
+
 def simulate_excitation(plant: PolePlant, excitations, duration, record_every=10, omega=30.0, gap=1.0):
     """Run a batch of excitations on the pole plant in MJX and return the dataset.
 
@@ -376,7 +415,13 @@ def simulate_excitation(plant: PolePlant, excitations, duration, record_every=10
     t_steps = np.arange(n_records * record_every) * dt
     refs = [e.evaluate(t_steps) for e in ex]
     qr, qdr, qddr = (jnp.asarray(np.stack([r[i][:, order] for r in refs])) for i in range(3))
-    tau_ff = _feedforward_fn(plant)(qr, qdr, qddr).reshape(len(ex), n_records, record_every, -1)
+    tau_ff = _feedforward_fn(plant)(qr, qdr, qddr)
+    over = _over_torque_limits(plant, np.asarray(tau_ff))
+    if over:
+        raise IdentificationError("the excitations ask for more torque than the plant's actuators give (CAD model "
+                                  "at the reference): " + "; ".join(over[:6]) + " (shrink them with "
+                                  "identification.excitation.within_torque_limits)")
+    tau_ff = tau_ff.reshape(len(ex), n_records, record_every, -1)
     q, v, qacc, ft = (np.asarray(x) for x in
                       _rollout_fn(plant, n_records, record_every)(q0, a, b, lw, kp, kd, tau_ff))
     B = len(ex)

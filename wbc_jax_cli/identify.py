@@ -37,6 +37,7 @@ def _identify_simulate_dataset(args, argv):
 
         if args.simulator == "mjx":
             with Phase(f"simulating {n} excitation trajectories of {args.duration:g} s (MJX, compile included)"):
+                ex = X.within_torque_limits(plant, ex, args.duration)
                 ds = X.simulate_excitation(plant, ex, args.duration, args.record_every)
         else:
             with Phase(f"inverse dynamics along {n} prescribed trajectories of {args.duration:g} s (MuJoCo C)"):

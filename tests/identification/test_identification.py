@@ -43,6 +43,7 @@ def sim(icub, cad):
     true = excitation.perturb_parameters(cad, seed=1)
     plant = excitation.pole_plant(ROBOT, true)
     ex = [excitation.random_fourier_excitation(icub, seed=s) for s in range(N_TRAJ)]
+    ex = excitation.within_torque_limits(plant, ex, DURATION)
     ds = excitation.simulate_excitation(plant, ex, DURATION, RECORD_EVERY)
     half = ds.n_samples // 2
     return dict(true=true, plant=plant, excitations=ex, train=ds.select(slice(0, half)),
@@ -177,6 +178,34 @@ def test_excitation_stays_within_limits_and_derivatives_match(icub):
         assert np.abs(qd).max(0).min() > 0.05  # every joint moves
         np.testing.assert_allclose(np.gradient(q, t, axis=0)[1:-1], qd[1:-1], atol=2e-4)
         np.testing.assert_allclose(np.gradient(qd, t, axis=0)[1:-1], qdd[1:-1], atol=2e-3)
+
+
+def test_excitations_are_kept_within_the_torque_limits(icub, sim):
+    """The iCub's torso pitch (24 N m, its description) cannot lean the upper body as far as the
+    random excitations ask on the pole (26 N m at the CAD model): the simulation refuses them,
+    naming the joint, and within_torque_limits shrinks that joint's harmonics only (offsets and
+    every other joint unchanged), after which the CAD feed-forward stays within every limit."""
+    from wbc_jax.control.qp_tsid import torque_limits
+
+    raw = [excitation.random_fourier_excitation(icub, seed=s) for s in range(N_TRAJ)]
+    with pytest.raises(excitation.IdentificationError, match="torso_pitch: .* > limit 24 N m"):
+        excitation.simulate_excitation(sim["plant"], raw, DURATION, RECORD_EVERY)
+    shrunk = sim["excitations"]
+    changed = set()
+    for r, e in zip(raw, shrunk):
+        np.testing.assert_array_equal(r.q0, e.q0)
+        rows = np.flatnonzero(np.any(r.a != e.a, 1) | np.any(r.b != e.b, 1))
+        changed.update(icub.joint_names[i] for i in rows)
+        assert np.all(np.abs(e.a[rows]) <= np.abs(r.a[rows]))
+    assert changed == {"torso_pitch"}, changed
+    t = np.arange(int(DURATION / 1e-3)) * 1e-3
+    fixed = sim["plant"].fixed_robot
+    order = [icub.joint_names.index(j) for j in fixed.joint_names]
+    lim = torque_limits(fixed)
+    for e in shrunk[:2]:
+        q, qd, qdd = (jnp.asarray(x[:, order]) for x in e.evaluate(t))
+        tau = np.asarray(excitation._feedforward_fn(sim["plant"])(q[None], qd[None], qdd[None]))[0]
+        assert np.all(np.abs(tau).max(0) <= lim)
 
 
 def test_simulated_dataset_agrees_with_mujoco_c(icub, sim):

@@ -53,7 +53,7 @@ def test_rollout_traces_forward_and_controller_once(monkeypatch):
 
     monkeypatch.setattr(mjx_forward, "forward", counted("forward", mjx_forward.forward))  # as mjx.step calls it
     monkeypatch.setattr(mjx, "forward", counted("forward", mjx.forward))  # as the public function
-    monkeypatch.setattr(loop, "control", counted("control", loop.control))
+    monkeypatch.setattr(loop.Controller, "step", counted("control", loop.Controller.step))
     e = setup(duration=0.03)
     cfg = loop.LoopConfig(duration=0.03, settle=0.0)
     out = jax.eval_shape(lambda key: loop.rollout(e["robot"], e["plant"], e["params"], cfg, e["qpos0"], key,
