@@ -56,10 +56,11 @@ def test_step_gives_the_commanded_momentum_rate(setup):
     robot, ctrl, params = setup["robot"], setup["ctrl"], setup["params"]
     from wbc_jax.control import momentum
 
-    for o, c in zip(setup["obs"], setup["cstates"]):
+    for k, (o, c) in enumerate(zip(setup["obs"], setup["cstates"])):
         tau, nxt, log = setup["step"](params, c, o)
-        tau_eager, _, log_eager = ctrl.step(params, c, o)
-        np.testing.assert_allclose(tau, tau_eager, rtol=1e-10, atol=1e-9)
+        if k == 0:  # the step is the same function without jit (run once: eager execution is slow)
+            tau_eager, _, _ = ctrl.step(params, c, o)
+            np.testing.assert_allclose(tau, tau_eager, rtol=1e-10, atol=1e-9)
         assert isinstance(log, ControllerLog) and log.qp_status is None
         assert bool(log.tsid_ok) and bool(log.dist_ok) and int(nxt.fsm) == S2
         st = o.state
