@@ -235,7 +235,10 @@ def test_mjx_sweep_matches_mujoco_c(sim):
 
 
 def test_cli_writes_metrics_and_reuses_the_compiled_sweep(sim, tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(sys.modules, "matplotlib", None)  # the CLI must not need matplotlib
+    # the CLI must not need matplotlib: hide it, with any of its modules an earlier test imported
+    for name in [m for m in list(sys.modules) if m == "matplotlib" or m.startswith("matplotlib.")]:
+        monkeypatch.setitem(sys.modules, name, None)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
     out = tmp_path / "run"
     ce.main(["--out", str(out), "--n-taus", str(N_TAUS)])
     metrics = json.loads((out / "metrics.json").read_text())
