@@ -49,6 +49,7 @@ def test_controller_is_a_pytree_with_static_config(setup):
         assert len(leaves) > 0 and type(jax.tree_util.tree_unflatten(tree, leaves)) is type(x)
 
 
+@pytest.mark.slow
 def test_step_gives_the_commanded_momentum_rate(setup):
     """Physics of one double-support step: the torques, through the constrained forward
     dynamics of the controller's own model, produce the eq. 13 momentum rate the controller
