@@ -9,13 +9,29 @@ from wbc_jax_cli.common import (EXIT_INPUT, EXIT_OK, EXIT_USAGE, CliError, Parse
                                 positive, record_beside, run_recorded)
 
 
+def _prepared(args):
+    """Device and precision applied; ``(out, folder, record name)``: the output file (its folder
+    created) and the run record written beside it."""
+    apply_device_and_precision(args)
+    out = out_file(args.out)
+    folder, rec = record_beside(out)
+    return out, folder, rec
+
+
+def _forwarded(main, fwd, data, out):
+    """``(exit code, record)`` of a module's ``main`` on the forwarded options; its status 2 (bad
+    input data, its one-line message printed) becomes ``EXIT_INPUT`` naming ``data``."""
+    code = call_main(main, fwd)
+    if code == 2:
+        return EXIT_INPUT, {"error": f"bad input data ({data})"}
+    return code, {"parameters": out.name}
+
+
 def _identify_simulate_dataset(args, argv):
     check_robot(args.robot)
     positive(args, "duration", "trajectories", "record_every")
     positive(args, "held_out", allow_zero=("held_out",))
-    apply_device_and_precision(args)
-    out = out_file(args.out)
-    folder, rec = record_beside(out)
+    out, folder, rec = _prepared(args)
 
     def job():
         import json
@@ -79,9 +95,7 @@ def prescribed_motion_dataset(plant, excitations, duration, record_every=10, gap
 def _identify_inertial(args, argv):
     check_file(args.data, "dataset")
     check_robot(args.robot)
-    apply_device_and_precision(args)
-    out = out_file(args.out)
-    folder, rec = record_beside(out)
+    out, folder, rec = _prepared(args)
 
     def job():
         from identification import inertial as I
@@ -93,10 +107,7 @@ def _identify_inertial(args, argv):
             fwd += ["--condition", args.condition]
         if args.drop_nonfinite:
             fwd.append("--drop-nonfinite")
-        code = call_main(I.main, fwd)
-        if code == 2:  # the module's status for bad input (its one-line message is printed)
-            return EXIT_INPUT, {"error": f"bad input data ({args.data})"}
-        return code, {"parameters": out.name}
+        return _forwarded(I.main, fwd, args.data, out)
 
     return run_recorded(folder, argv, args, job, record_name=rec)
 
@@ -105,9 +116,7 @@ def _identify_simulate_log(args, argv):
     check_robot(args.robot)
     positive(args, "duration", "velocity_noise", "torque_noise_frac", allow_zero=("velocity_noise",
                                                                                   "torque_noise_frac"))
-    apply_device_and_precision(args)
-    out = out_file(args.out)
-    folder, rec = record_beside(out)
+    out, folder, rec = _prepared(args)
 
     def job():
         import jax
@@ -139,9 +148,7 @@ def _identify_simulate_log(args, argv):
 def _identify_motors(args, argv):
     check_file(args.log, "motor log")
     check_robot(args.robot)
-    apply_device_and_precision(args)
-    out = out_file(args.out)
-    folder, rec = record_beside(out)
+    out, folder, rec = _prepared(args)
 
     def job():
         from identification import motors as IM
@@ -152,10 +159,7 @@ def _identify_motors(args, argv):
             fwd += ["--torque-noise-std", str(args.torque_noise_std)]
         if args.drop_nonfinite:
             fwd.append("--drop-nonfinite")
-        code = call_main(IM.main, fwd)
-        if code == 2:
-            return EXIT_INPUT, {"error": f"bad input data ({args.log})"}
-        return code, {"parameters": out.name}
+        return _forwarded(IM.main, fwd, args.log, out)
 
     return run_recorded(folder, argv, args, job, record_name=rec)
 

@@ -32,7 +32,6 @@ from wbc_jax._precision import full_float32_matmuls
 from wbc_jax.actuation.layer import IdealActuation, ideal_actuation
 from wbc_jax.control import fsm as FSM
 from wbc_jax.control.controller import Controller, ControllerConfig, ControllerParams, Observation
-from wbc_jax.dynamics import controller_quantities
 from wbc_jax.progress import scan_tick
 from wbc_jax.robot.state import RobotState
 from wbc_jax.sim.plant import Plant, contact_wrenches, plant_data, plant_overflow
@@ -112,7 +111,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     d0 = jax.tree_util.tree_map(lambda x: x.astype(fdt) if jnp.issubdtype(x.dtype, jnp.floating) else x,
                                 plant_data(plant)).replace(qpos=jnp.asarray(qpos0, fdt))
     state0 = RobotState.from_mujoco(robot, d0.qpos, d0.qvel)
-    dtype = jax.eval_shape(lambda: controller_quantities(robot, state0, ()).com).dtype  # the controller's precision
+    dtype = jnp.result_type(robot.inertial_params, d0.qpos)  # the controller's precision (that of its CoM)
     sole_centres = jnp.asarray(sole_centres if sole_centres is not None else np.zeros((2, 3)), dtype)
     arm_points = jnp.asarray(arm_points if arm_points is not None else np.zeros((2, 3)), dtype)
     controller = Controller(robot, sole_centres, arm_points, _controller_config(cfg))

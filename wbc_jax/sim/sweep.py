@@ -32,6 +32,7 @@ experiments' sweeps (``experiments/sweep.py``, ``wbc-jax sweep``) are one such c
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import io
 import json
@@ -396,7 +397,7 @@ def device_memory_limit(dev, override=None):
     return avail // n_cpu
 
 
-class ChunkRunner:
+class ChunkRunner(abc.ABC):
     """Compiles and runs chunks of one design on a set of local devices.
 
     Subclasses (or callers) provide :meth:`rollout_fn`: ``rollout_fn(micro, local_n)`` ->
@@ -423,9 +424,9 @@ class ChunkRunner:
         self.memory = {}
         self.one_world = bool(one_world)
 
+    @abc.abstractmethod
     def rollout_fn(self, micro, local_n):
         """``fn(p, i)``: the traced metrics of one rollout (see the class doc)."""
-        raise NotImplementedError
 
     def _local_fn(self, micro, local_n):
         import jax
