@@ -2,11 +2,11 @@
 
 Times ``jit(vmap(bundle))`` where the bundle is what a whole-body controller needs at every
 step: mass matrix + bias forces + the two sole Jacobians + centroidal momentum matrix
-(:func:`wbc_jax.dynamics.whole_body_bundle`), against ``mjx.forward`` of the same model with
-contacts disabled, side by side in one run, at several batch sizes. Compile time is reported
-apart from run time. Prints a table and writes JSON. Also reported: the per-stage split
-(kinematics / M / h / Jacobians, each timed alone with the stages it needs; ``--no-split``
-skips it) and the number of top-level compiled ops (on a GPU, kernel launches) of each
+(:func:`wbc_jax.dynamics.whole_body_bundle`, a ``WholeBodyBundle``), against ``mjx.forward`` of
+the same model with contacts disabled, side by side in one run, at several batch sizes. Compile
+time is reported apart from run time. Prints a table and writes JSON. Also reported: the
+per-stage split (kinematics / M / h / Jacobians, each timed alone with the stages it needs;
+``--no-split`` skips it) and the number of top-level compiled ops (on a GPU, kernel launches) of each
 program. ``--profile BATCH`` lists the bundle's compiled ops by device time (from a
 ``jax.profiler`` trace); ``--ablations BATCH`` times the bundle with each design choice of the
 dynamics core undone (see :mod:`wbc_jax.dynamics._stages`).

@@ -36,6 +36,7 @@ def run_baseline(d, table, n_rollouts, log=print):
     import jax.numpy as jnp
     import mujoco
 
+    from wbc_jax.actuation import ActuationInputs
     from wbc_jax.control import Controller, Observation
     from wbc_jax.sim import SKIN_THRESHOLD_N
     from experiments.sweep import _base
@@ -77,8 +78,8 @@ def run_baseline(d, table, n_rollouts, log=print):
             a = FSM.active_tasks(cstate.fsm)
             st = RobotState.from_mujoco(robot, pre_qpos, pre_qvel)
             nudot = jnp.concatenate([qacc[:3], st.base_rotation @ qacc[3:6], qacc[6:]])
-            obs = dict(state=state, ft=ft, arm_active=jnp.stack([a.left_arm, a.right_arm]), sample_state=st,
-                       sample_nudot=nudot)
+            obs = ActuationInputs(state=state, ft=ft, arm_active=jnp.stack([a.left_arm, a.right_arm]),
+                                  sample_state=st, sample_nudot=nudot)
             V, act_carry, _ = act.command(robot, act_carry, tau, obs, k, cfg)
             return V, cstate, act_carry
 

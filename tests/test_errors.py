@@ -102,14 +102,14 @@ s = wbc_jax.RobotState(jnp.zeros(3), jnp.asarray(quat, jnp.float32), jnp.asarray
                        jnp.asarray(rng.normal(size=6), jnp.float32), jnp.asarray(rng.normal(size=32), jnp.float32))
 out = jax.jit(lambda s: D.whole_body_bundle(r, s))(s)
 grad = jax.jit(jax.grad(lambda pi: jnp.sum(D.bias_forces(r.with_inertial_parameters(pi), s))))(r.inertial_params)
-assert out["M"].dtype == jnp.float32 and grad.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(grad)))
+assert out.M.dtype == jnp.float32 and grad.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(grad)))
 m = r.mj_model; d = mujoco.MjData(m)
 qpos, qvel = s.to_mujoco(r); d.qpos[:] = np.asarray(qpos, float); d.qvel[:] = np.asarray(qvel, float)
 mujoco.mj_forward(m, d)
 M = np.zeros((m.nv, m.nv)); mujoco.mj_fullM(m, d, M)
 T = np.eye(m.nv); T[3:6, 3:6] = np.asarray(s.base_rotation, float).T
-err = np.abs(np.asarray(out["M"], float) - T.T @ M @ T).max() / np.abs(M).max()
-errh = np.abs(np.asarray(out["h"], float) - T.T @ d.qfrc_bias).max() / np.abs(d.qfrc_bias).max()
+err = np.abs(np.asarray(out.M, float) - T.T @ M @ T).max() / np.abs(M).max()
+errh = np.abs(np.asarray(out.h, float) - T.T @ d.qfrc_bias).max() / np.abs(d.qfrc_bias).max()
 assert err < 1e-5 and errh < 1e-5, (err, errh)
 print("float32 ok", err, errh)
 """

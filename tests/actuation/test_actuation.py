@@ -415,6 +415,32 @@ def test_layer_plant_side(icub, tr):
     assert V32.dtype == jnp.float32
 
 
+def test_actuation_inputs_travel_through_jit_and_vmap(icub):
+    """``ActuationInputs`` (what an actuation layer senses) is a frozen pytree; the sample fields
+    are ``None`` (no leaves) unless the rollout fills them for a layer that uses them."""
+    import dataclasses
+
+    from wbc_jax import RobotState
+
+    s = RobotState.zero(icub)
+    obs = actuation.ActuationInputs(state=s, ft=jnp.ones((len(icub.ft_sensor_names), 6)), arm_active=jnp.zeros(2, bool))
+    assert obs.sample_state is None and obs.sample_nudot is None
+    assert len(jax.tree_util.tree_leaves(obs)) == 7  # the state's five arrays, ft, arm_active
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        obs.ft = None
+    full = obs.replace(sample_state=s, sample_nudot=jnp.arange(icub.nv, dtype=jnp.float64))
+    assert len(jax.tree_util.tree_leaves(full)) == 7 + 5 + 1
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 2 * x]), full)
+    out = jax.jit(jax.vmap(lambda o: o.sample_nudot + jnp.sum(o.ft) + o.sample_state.joint_positions.sum()))(batch)
+    np.testing.assert_array_equal(out, np.stack([np.arange(icub.nv) + obs.ft.size, 2 * np.arange(icub.nv) + 2 * obs.ft.size]))
+    # the ideal layer passes the desired torque through, whatever it senses
+    tau = jnp.linspace(-1.0, 1.0, icub.n_joints)
+    layer = actuation.IdealActuation()
+    V, carry, log = jax.jit(lambda o: layer.command(icub, layer.init(icub, s), tau, o, 0, None))(obs)
+    np.testing.assert_array_equal(V, tau)
+    assert carry == () and log == {}
+
+
 def test_stable_plant_k_s_meets_its_bound(icub, tr):
     c = actuation.nominal_coefficients(tr)
     dt, alpha = 0.001, 0.5

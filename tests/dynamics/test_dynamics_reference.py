@@ -173,3 +173,57 @@ def test_ball_joints_are_refused_with_the_joint_named(tmp_path):
                     "<joint name='shoulder' type='ball'/><geom size='0.1'/></body></body></worldbody></mujoco>")
     with pytest.raises(ModelError, match="'shoulder' is a ball joint"):
         wbc_jax.load_robot(path)
+
+
+def test_whole_body_bundle_holds_the_terms_checked_above(icub, cases):
+    """``whole_body_bundle`` is a ``WholeBodyBundle`` pytree: M, h, the foot contacts' Jacobians
+    stacked in the order of its static ``frames`` and A_G, the quantities checked against
+    MuJoCo above; batched under ``vmap``; a frame it was not asked for is refused by name."""
+    import jax
+
+    from wbc_jax import dynamics
+    from wbc_jax.errors import UnknownNameError
+
+    bundle = jax.jit(dynamics.whole_body_bundle, static_argnums=2)
+    for s, _, r in cases[:2]:
+        b = bundle(icub, s)
+        assert isinstance(b, dynamics.WholeBodyBundle) and b.frames == ("l_sole", "r_sole")
+        assert b.J.shape == (2, 6, icub.nv)
+        assert_rel(b.M, r["M"], 1e-12)
+        assert_rel(b.h, r["h"], 1e-12)
+        assert_rel(b.A_G, r["A_G"], 1e-10)
+        for k, f in enumerate(b.frames):
+            assert_rel(b.jacobian(f), r["frames"][f][2], 1e-12)
+            np.testing.assert_array_equal(b.jacobian(f), b.J[k])
+    s = cases[0][0]
+    b = bundle(icub, s, ("r_hand", "chest"))
+    assert b.frames == ("r_hand", "chest")
+    assert_rel(b.J[0], cases[0][2]["frames"]["r_hand"][2], 1e-12)
+    assert_rel(b.J[1], cases[0][2]["frames"]["chest"][2], 1e-12)
+    with pytest.raises(UnknownNameError, match="'l_sole'"):
+        b.jacobian("l_sole")
+    batch = jax.tree_util.tree_map(lambda *x: np.stack(x), *[c[0] for c in cases[:3]])
+    bb = jax.jit(jax.vmap(dynamics.whole_body_bundle, in_axes=(None, 0)))(icub, batch)
+    assert bb.frames == ("l_sole", "r_sole") and bb.J.shape == (3, 2, 6, icub.nv) and bb.A_G.shape == (3, 6, icub.nv)
+    for i, (s, _, r) in enumerate(cases[:3]):
+        assert_rel(bb.jacobian("r_sole")[i], r["frames"]["r_sole"][2], 1e-12)
+        assert_rel(bb.M[i], r["M"], 1e-12)
+
+
+def test_whole_body_bundle_of_a_fixed_base_has_no_centroidal_matrix(tmp_path):
+    import jax
+
+    import wbc_jax
+    from wbc_jax import dynamics
+
+    path = tmp_path / "fixed.xml"
+    path.write_text(MIXED_JOINTS_XML.format(root_joint=""))
+    robot = wbc_jax.load_robot(path)
+    s = random_state(robot, np.random.default_rng(5))
+    b = dynamics.whole_body_bundle(robot, s)  # no description: no foot contacts, no frames
+    assert b.frames == () and b.J.shape == (0, 6, robot.nv) and b.A_G is None
+    assert len(jax.tree_util.tree_leaves(b)) == 3
+    b = dynamics.whole_body_bundle(robot, s, ["tip"])
+    assert b.frames == ("tip",) and b.A_G is None
+    assert_rel(b.jacobian("tip"), D.frame_jacobian(robot, s, "tip"), 1e-12)
+    assert_rel(b.M, D.mass_matrix(robot, s), 1e-12)

@@ -10,8 +10,8 @@ Nori et al. 2015, §3.3.2-3.3.3. Modules:
   (:func:`robot_transmission`) such as the iCub torso's differential (:func:`torso_coupling`).
 * :mod:`~wbc_jax.actuation.torque_control`: eq. 4 with ``tanh`` smoothing, PI and anti-windup.
 * :mod:`~wbc_jax.actuation.layer`: the actuation layers of a closed loop
-  (:class:`ActuationLayer`: :class:`IdealActuation`, :class:`MotorActuation`), the
-  controller-side command and the plant-side torque.
+  (:class:`ActuationLayer`: :class:`IdealActuation`, :class:`MotorActuation`; what they sense,
+  :class:`ActuationInputs`), the controller-side command and the plant-side torque.
 * :mod:`~wbc_jax.actuation.parameters`: versioned JSON parameter files.
 
 Fitting the coefficients from logs lives in :mod:`identification.motors`.
@@ -21,9 +21,9 @@ from wbc_jax.actuation.coupling import (MECHANISMS, CoupledGroup, CouplingError,
                                         differential_group, robot_transmission, torso_coupling)
 from wbc_jax.actuation.errors import (MissingMotorsError, ParameterFileError, RobotMismatchError,  # noqa: F401
                                       UnidentifiedCoefficientError)
-from wbc_jax.actuation.layer import (ActuationLayer, IdealActuation, MotorActuation, actuation_command,  # noqa: F401
-                                     ideal_actuation, make_motor_actuation, mjx_plant_actuation, plant_joint_torque,
-                                     stable_plant_k_s, true_motor_coefficients)
+from wbc_jax.actuation.layer import (ActuationInputs, ActuationLayer, IdealActuation, MotorActuation,  # noqa: F401
+                                     actuation_command, ideal_actuation, make_motor_actuation, mjx_plant_actuation,
+                                     plant_joint_torque, stable_plant_k_s, true_motor_coefficients)
 from wbc_jax.actuation.motor import (COEFFICIENT_NAMES, MotorCoefficients,  # noqa: F401
                                      friction_voltage, motor_regressor, motor_torque, motor_voltage,
                                      nominal_coefficients, perturbed_coefficients, smooth_sign, step)

@@ -47,8 +47,9 @@ from wbc_jax.actuation.parameters import load_motor_parameters
 from wbc_jax.actuation.torque_control import (TorqueControlGains, TorqueControlState, init_torque_control_state,
                                               torque_control_step)
 from wbc_jax.estimation import Contact, estimate_joint_torques
+from wbc_jax.robot.state import RobotState
 
-__all__ = ["ActuationLayer", "IdealActuation", "MotorActuation", "ideal_actuation", "make_motor_actuation",
+__all__ = ["ActuationInputs", "ActuationLayer", "IdealActuation", "MotorActuation", "ideal_actuation", "make_motor_actuation",
            "true_motor_coefficients", "actuation_command", "plant_joint_torque", "mjx_plant_actuation",
            "stable_plant_k_s"]
 
@@ -144,6 +145,41 @@ def ideal_actuation(plant_m, tau, qvel):
     return tau + plant_m.dof_damping[6:] * qvel[6:]
 
 
+@dataclasses.dataclass(frozen=True)
+class ActuationInputs:
+    """What an :class:`ActuationLayer` senses at one control period (the ``obs`` of
+    :meth:`ActuationLayer.command`; a registered pytree, every field traced).
+
+    * ``state``: the :class:`~wbc_jax.RobotState` the whole-body controller used at ``t_k``
+      (joint encoders and base estimator; mixed base velocity, world axes);
+    * ``ft``: (n_ft, 6) the F/T readings in ``robot.ft_sensor_names`` order, noise (and any
+      bias) included, rows ``[force (N); torque (N m)]`` in the sensor's axes, URDF
+      convention (:func:`wbc_jax.estimation.ft_from_mujoco`);
+    * ``arm_active``: (2,) bool, the FSM's active arm contacts (left, right);
+    * ``sample_state``: the :class:`~wbc_jax.RobotState` at the instant of the F/T readings
+      (the start of the plant's last step, ``t_k - sim_dt``), or ``None``;
+    * ``sample_nudot``: (nv,) the plant's own mixed acceleration at that instant (m/s^2 and
+      rad/s^2 for the base, world axes; rad/s^2 for the joints; a diagnostic a real robot does
+      not have), or ``None``.
+
+    The rollout fills ``sample_state`` and ``sample_nudot`` only for a layer whose
+    ``uses_sample_state`` is True; otherwise they are ``None``.
+    """
+
+    state: RobotState
+    ft: jax.Array
+    arm_active: jax.Array
+    sample_state: RobotState | None = None
+    sample_nudot: jax.Array | None = None
+
+    def replace(self, **kw) -> ActuationInputs:
+        return dataclasses.replace(self, **kw)
+
+
+jax.tree_util.register_dataclass(ActuationInputs, data_fields=["state", "ft", "arm_active", "sample_state",
+                                                               "sample_nudot"], meta_fields=[])
+
+
 class ActuationLayer(Protocol):
     """What :func:`wbc_jax.sim.rollout` calls between the whole-body controller and the plant.
 
@@ -151,13 +187,14 @@ class ActuationLayer(Protocol):
     * ``command(robot, carry, tau_d, obs, k, cfg)`` -> ``(command, carry, log)``, once per
       control period, after the whole-body controller: ``tau_d`` (n,) the desired joint
       torques (N m, finite), ``k`` the control-step index, ``cfg`` the loop's settings
-      (``control_dt``, ``arms``), ``obs`` a dict of what the robot senses: ``state`` (the
-      ``RobotState`` the whole-body controller used), ``ft`` (n_ft, 6) the F/T readings (noise
-      included), ``arm_active`` (2,) bool the FSM's active arm contacts (left, right), and,
-      for a layer whose ``uses_sample_state`` is True, ``sample_state`` (the ``RobotState`` at
-      the instant of the F/T readings) and ``sample_nudot`` (nv,) the plant's own mixed
-      acceleration at that instant (a diagnostic a real robot does not have); ``command`` is
-      held over the plant substeps, ``log`` a dict of per-step arrays;
+      (``control_dt``, ``arms``), ``obs`` an :class:`ActuationInputs` of what the robot
+      senses: ``state`` (the ``RobotState`` the whole-body controller used), ``ft`` (n_ft, 6)
+      the F/T readings (noise included), ``arm_active`` (2,) bool the FSM's active arm
+      contacts (left, right), and, for a layer whose ``uses_sample_state`` is True,
+      ``sample_state`` (the ``RobotState`` at the instant of the F/T readings) and
+      ``sample_nudot`` (nv,) the plant's own mixed acceleration at that instant (a diagnostic
+      a real robot does not have; both ``None`` otherwise); ``command`` is held over the plant
+      substeps, ``log`` a dict of per-step arrays;
     * ``plant(plant_m, command, qvel)`` -> the MJX ``ctrl`` (joint-torque actuators), at
       every plant step.
 
@@ -169,7 +206,7 @@ class ActuationLayer(Protocol):
 
     def init(self, robot, state0): ...
 
-    def command(self, robot, carry, tau_d, obs, k, cfg): ...
+    def command(self, robot, carry, tau_d, obs: ActuationInputs, k, cfg): ...
 
     def plant(self, plant_m, command, qvel): ...
 
@@ -185,7 +222,7 @@ class IdealActuation:
     def init(self, robot, state0):
         return ()
 
-    def command(self, robot, carry, tau_d, obs, k, cfg):
+    def command(self, robot, carry, tau_d, obs: ActuationInputs, k, cfg):
         return tau_d, carry, {}
 
     def plant(self, plant_m, command, qvel):
@@ -200,7 +237,7 @@ class MotorActuation:
     from one consistent sensor snapshot: MuJoCo computes its sensors before it integrates, so
     the F/T readings available at ``t_k`` are those of the plant's last step, at
     ``t_k - sim_dt``; the encoders and the base state are read at that same instant
-    (``obs["sample_state"]``):
+    (``obs.sample_state``):
 
     1. accelerations from what a real robot has: the backward difference of the sampled mixed
        velocity ``nu`` (base velocity of the base estimator, joint velocities of the encoders)
@@ -270,24 +307,24 @@ class MotorActuation:
             tau_hat = jnp.where(use, with_arms, tau_hat)
         return tau_hat
 
-    def command(self, robot, carry, tau_d, obs, k, cfg):
+    def command(self, robot, carry, tau_d, obs: ActuationInputs, k, cfg):
         pi, nu_prev, tau_d_prev = carry
-        sample, ft = obs["sample_state"], obs["ft"]
+        sample, ft = obs.sample_state, obs.ft
         nu = sample.generalized_velocity()
         acc_fd = (nu - nu_prev) / cfg.control_dt
-        acc = acc_fd + self.plant_acceleration * (obs["sample_nudot"] - acc_fd)
-        tau_hat = self.estimate(robot, sample, acc, ft, obs["arm_active"], cfg)
+        acc = acc_fd + self.plant_acceleration * (obs.sample_nudot - acc_fd)
+        tau_hat = self.estimate(robot, sample, acc, ft, obs.arm_active, cfg)
         finite = lambda x: jnp.all(jnp.isfinite(x))  # noqa: E731
         est_ok = (k > 0) & finite(ft) & finite(acc) & finite(tau_hat)
         shift = self.delay_compensation * (tau_d - tau_d_prev)
         tau_meas = jnp.where(est_ok, tau_hat + shift, tau_d)
         V, new = actuation_command(self.transmission, self.coeffs, self.gains, pi, tau_d, tau_meas,
-                                   obs["state"].joint_velocities, cfg.control_dt)
+                                   obs.state.joint_velocities, cfg.control_dt)
         act_ok = finite(V) & finite(new.integral)
         V = jnp.where(act_ok, V, 0.0)
         new = TorqueControlState(jnp.where(act_ok, new.integral, pi.integral))
         log = dict(tau_hat=tau_hat, voltage=V, estimate_ok=est_ok, actuation_ok=act_ok, torque_integral=new.integral,
-                   nudot_estimator=acc, nudot_plant=obs["sample_nudot"], qdot_sample=sample.joint_velocities,
+                   nudot_estimator=acc, nudot_plant=obs.sample_nudot, qdot_sample=sample.joint_velocities,
                    qpos_sample=jnp.concatenate([sample.base_position, sample.base_quaternion, sample.joint_positions]))
         return V, (new, nu, tau_d), log
 

@@ -11,5 +11,5 @@ from wbc_jax.dynamics.frames import frame_bias_acceleration, frame_jacobian, fra
 from wbc_jax.dynamics.regressor import regressor  # noqa: F401
 from wbc_jax.dynamics.rigid_body import (bias_forces, external_generalized_forces, forward_dynamics,  # noqa: F401
                                          generalized_gravity, inverse_dynamics, mass_matrix)
-from wbc_jax.dynamics.bundle import (ControllerQuantities, FrameQuantities, controller_quantities,  # noqa: F401
-                                     whole_body_bundle)
+from wbc_jax.dynamics.bundle import (ControllerQuantities, FrameQuantities, WholeBodyBundle,  # noqa: F401
+                                     controller_quantities, whole_body_bundle)

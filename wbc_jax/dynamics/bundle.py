@@ -14,19 +14,51 @@ from wbc_jax.dynamics.rigid_body import _mass_matrix, _rne
 from wbc_jax.errors import UnknownNameError
 
 
-def whole_body_bundle(robot, state, frames=None):
-    """``dict(M, h, J: {frame: (6, nv)}, A_G)`` computed with shared kinematics.
+@dataclasses.dataclass(frozen=True)
+class WholeBodyBundle:
+    """The terms of the floating-base equation of motion at one state, from one pass of the
+    stages (:func:`whole_body_bundle`; a registered pytree, ``frames`` is static).
+
+    ``M`` (nv, nv) the mass matrix, ``h`` (nv,) the bias forces (Coriolis, centrifugal and
+    gravity), ``J`` (k, 6, nv) the Jacobians of the ``k`` frames of ``frames`` stacked in that
+    order (mixed representation, rows ``[linear; angular]`` in world axes), ``A_G`` (6, nv) the
+    centroidal momentum matrix (``[linear; angular]`` about the CoM), ``None`` for a fixed
+    base. One frame's Jacobian by name with :meth:`jacobian`. Under ``vmap`` every array gains
+    the batch axes in front.
+    """
+
+    M: jax.Array
+    h: jax.Array
+    J: jax.Array
+    A_G: jax.Array | None
+    frames: tuple = ()
+
+    def jacobian(self, name: str) -> jax.Array:
+        """The Jacobian (..., 6, nv) of frame ``name`` (``UnknownNameError`` if it was not asked
+        for); leading batch axes of a batched bundle are kept."""
+        if name not in self.frames:
+            raise UnknownNameError("frame of this whole-body bundle", name, self.frames)
+        return self.J[..., self.frames.index(name), :, :]
+
+
+jax.tree_util.register_dataclass(WholeBodyBundle, data_fields=["M", "h", "J", "A_G"], meta_fields=["frames"])
+
+
+def whole_body_bundle(robot, state, frames=None) -> WholeBodyBundle:
+    """M, h, the frames' Jacobians and A_G computed with shared kinematics
+    (:class:`WholeBodyBundle`).
 
     ``frames``: the frames whose Jacobians are computed; default: the frames of the robot
     description's foot contacts (e.g. the soles), none for a robot without a description."""
     if frames is None:
         frames = tuple(c.frame for c in robot.contacts_of_kind("foot"))
+    frames = tuple(frames)
     st = S.stages(robot, state)
     M = _mass_matrix(robot, st)
-    out = {"M": M, "h": _rne(robot, st), "J": {f: _frame_jacobian(robot, st, robot.frame_id(f)) for f in frames}}
-    if robot.floating_base:
-        out["A_G"] = _shift_rows(robot, st, _com(robot, st), M[:6])
-    return out
+    Js = [_frame_jacobian(robot, st, robot.frame_id(f)) for f in frames]
+    J = jnp.stack(Js) if Js else jnp.zeros((0, 6, M.shape[0]), M.dtype)
+    A_G = _shift_rows(robot, st, _com(robot, st), M[:6]) if robot.floating_base else None
+    return WholeBodyBundle(M=M, h=_rne(robot, st), J=J, A_G=A_G, frames=frames)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,7 +29,7 @@ import numpy as np
 from mujoco import mjx
 
 from wbc_jax._precision import full_float32_matmuls
-from wbc_jax.actuation.layer import IdealActuation, ideal_actuation
+from wbc_jax.actuation.layer import ActuationInputs, IdealActuation, ideal_actuation
 from wbc_jax.control import fsm as FSM
 from wbc_jax.control.controller import Controller, ControllerConfig, ControllerParams, Observation
 from wbc_jax.progress import scan_tick
@@ -149,7 +149,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         st = RobotState.from_mujoco(robot, qpos, qvel)
         R = st.base_rotation
         nudot = jnp.concatenate([d.qacc[:3], R @ d.qacc[3:6], d.qacc[6:]])
-        return dict(obs, sample_state=st, sample_nudot=nudot)
+        return obs.replace(sample_state=st, sample_nudot=nudot)
 
     def plant_period(d, command, pre, first, halted):
         """The plant steps of one control period and the plant's half of the period's log."""
@@ -178,7 +178,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         tau, cstate, clog = controller.step(params, cstate, Observation(state, t, skin, ft))
         tau = jnp.where(jnp.all(jnp.isfinite(tau)), tau, 0.0)  # never NaN to the plant
         act = FSM.active_tasks(cstate.fsm)
-        obs = dict(state=state, ft=ft, arm_active=jnp.stack([act.left_arm, act.right_arm]))
+        obs = ActuationInputs(state=state, ft=ft, arm_active=jnp.stack([act.left_arm, act.right_arm]))
         if sampled:
             obs = observe(d, pre, obs)
         command, act_carry, act_log = actuation.command(robot, act_carry, tau, obs, k, cfg)
