@@ -128,28 +128,32 @@ def scaled_com_amplitude(robot) -> float:
     return COM_AMPLITUDE_M * home_com_height(robot) / home_com_height(wbc_jax.load_robot(REFERENCE_ROBOT))
 
 
-def bent_knee_posture(mj_model, qpos, bend):
-    """``qpos`` with both legs crouched by ``bend`` rad at the knee: knee pitch ``-bend``, hip
-    pitch ``+bend / 2`` and ankle pitch ``-bend / 2`` (the iCub's hip and knee pitch axes point the
-    same way and its ankle pitch axis the other, so the feet keep their orientation), and the base
-    translated by the feet's mean displacement, so that they stand on the ground where the
-    straight-legged posture stood (the two legs of the iCub's model differ slightly: at
-    ``bend = 0.4`` each foot ends 11 um from its place). ``ModelError`` naming the culprit when
-    a leg joint is missing, ``bend`` leaves a joint's range, or the feet would turn (a model
-    whose leg axes differ)."""
+def bent_knee_posture(robot, qpos, bend):
+    """``qpos`` with the legs crouched by ``bend`` rad from it (stretched for ``bend < 0``): every joint of the robot
+    description's ``[crouch]`` table moved by its factor times ``bend`` (for the iCub the knee
+    pitch by ``-bend`` and the hip and ankle pitch by ``+-bend / 2``, so that the feet keep their
+    orientation), and the base translated by the feet's mean displacement, so that they stand
+    on the ground where they stood before (the two legs of a model may differ slightly: the
+    iCub's feet end 11 um from their place at ``bend = 0.4``). ``ModelError`` naming the culprit
+    when the description has no crouch, ``bend`` leaves a joint's range, or the feet would turn."""
     import mujoco
 
     from wbc_jax.errors import ModelError
 
     bend = float(bend)
-    if not np.isfinite(bend) or bend < 0:
-        raise ModelError(f"knee bend {bend!r}: a finite angle >= 0 (rad)")
+    if not np.isfinite(bend):
+        raise ModelError(f"knee bend {bend!r}: a finite angle (rad)")
     q = np.array(qpos, np.float64)
     if bend == 0:
         return q
-    feet = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, f"{s}_foot") for s in "lr"]
-    if min(feet) < 0:
-        raise ModelError("knee bend: the model has no l_foot / r_foot bodies")
+    crouch = robot.crouch
+    if not crouch:
+        raise ModelError(f"knee bend: the description of robot {robot.name!r} has no [crouch] table (the leg "
+                         "joints a crouch moves, docs/guides/bring-your-own-robot.md)")
+    mj_model = robot.mj_model
+    feet = [int(robot.info.frame_body[robot.frame_id(c.frame)]) for c in robot.contacts_of_kind("foot")]
+    if not feet:
+        raise ModelError(f"knee bend: robot {robot.name!r} has no foot contacts in its description")
     d = mujoco.MjData(mj_model)
 
     def feet_poses(x):
@@ -158,20 +162,18 @@ def bent_knee_posture(mj_model, qpos, bend):
         return d.xpos[feet].copy(), d.xmat[feet].copy()
 
     p0, r0 = feet_poses(q)
-    for side in "lr":
-        for joint, delta in (("hip_pitch", bend / 2), ("knee", -bend), ("ankle_pitch", -bend / 2)):
-            j = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"{side}_{joint}")
-            if j < 0:
-                raise ModelError(f"knee bend: the model has no joint {side}_{joint}")
-            a = mj_model.jnt_qposadr[j]
-            q[a] += delta
-            lo, hi = mj_model.jnt_range[j]
-            if mj_model.jnt_limited[j] and not lo <= q[a] <= hi:
-                raise ModelError(f"knee bend {bend}: {side}_{joint} at {q[a]:.3f} rad leaves its range "
-                                 f"[{lo:.3f}, {hi:.3f}]")
+    for joint, factor in crouch.items():
+        j = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, joint)
+        if j < 0:
+            raise ModelError(f"knee bend: the model has no joint {joint} (of the [crouch] table)")
+        a = mj_model.jnt_qposadr[j]
+        q[a] += factor * bend
+        lo, hi = mj_model.jnt_range[j]
+        if mj_model.jnt_limited[j] and not lo <= q[a] <= hi:
+            raise ModelError(f"knee bend {bend}: {joint} at {q[a]:.3f} rad leaves its range [{lo:.3f}, {hi:.3f}]")
     p1, r1 = feet_poses(q)
     if np.max(np.abs(r1 - r0)) > 1e-9:
-        raise ModelError("knee bend: the feet turn with this model's hip, knee and ankle pitch axes")
+        raise ModelError("knee bend: the feet turn with the [crouch] factors of this robot's description")
     q[:3] += (p0 - p1).mean(axis=0)  # the base is free: translating it moves both feet by as much
     return q
 
@@ -185,7 +187,7 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     forces and ``ft_noise_torque`` (N m; default ``ft_noise``) on the torques of every sensor.
     ``controller``: ``"analytic"`` or ``"qp"``; ``friction``: the plant's geom friction and
     the QP controller's cone coefficient (``None``: the model's, 1.0). ``knee_bend``: start and
-    hold the posture of :func:`bent_knee_posture` (0: the home posture, straight legs).
+    hold the posture of :func:`bent_knee_posture`, crouched from the home posture (0: the home posture).
     ``com_amplitude``: of the CoM sinusoid (m; the paper's 0.02 m for the iCub,
     :func:`scaled_com_amplitude` for another robot)."""
     import wbc_jax
@@ -200,7 +202,7 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
         robot = robot.with_inertial_parameters(robot.inertial_params * (1.0 + mass_error))
     robot = robot.astype(dtype)
     polys, centres = sole_polygons(robot)
-    qpos0 = bent_knee_posture(robot.mj_model, robot.mj_model.key_qpos[0], knee_bend)
+    qpos0 = bent_knee_posture(robot, robot.mj_model.key_qpos[0], knee_bend)
     q_des = qpos0[7:]
     cfg = LoopConfig(duration=duration, controller=controller, settle=SETTLE_S)
     ftt = ft_noise if ft_noise_torque is None else ft_noise_torque
@@ -234,8 +236,8 @@ def check_arguments(args):
         from wbc_jax.errors import ModelError
 
         try:
-            m = wbc_jax.load_robot(args.robot, scene="flat").mj_model
-            bent_knee_posture(m, m.key_qpos[0], bend)
+            r = wbc_jax.load_robot(args.robot, scene="flat")
+            bent_knee_posture(r, r.mj_model.key_qpos[0], bend)
         except ModelError as e:
             raise ValueError(f"--knee-bend {bend}: {e}") from None
 
@@ -656,7 +658,8 @@ def add_arguments(ap):
     ap.add_argument("--mass-error", type=float, default=0.0, help="controller model masses scaled by 1 + this")
     ap.add_argument("--ft-noise", type=float, default=0.0, help="F/T noise std (N, and N m unless --ft-noise-torque)")
     ap.add_argument("--knee-bend", type=float, default=0.0,
-                    help="start and hold a crouched posture: knees bent by this (rad), hips and ankles by half")
+                    help="start and hold the home posture crouched by this (rad; negative: stretched), each leg "
+                         "joint moved by its factor of the robot description's [crouch] table")
     ap.add_argument("--com-amplitude", default=None,
                     help="CoM sinusoid amplitude: m, or 'scaled' (the paper's 0.02 m times the robot's home CoM "
                          "height over the iCub's); default 0.02")

@@ -17,7 +17,7 @@ rollout (:mod:`experiments.sweep_loop`), the summary, the maps and the command l
      "fixed": {NAME: VALUE or {"like": NAME, "scale": s}, ...},
      "solver_iterations": 0, "solver_ls_iterations": 0,   # plant solver limits (0: the model's)
      "plant_contacts": "all" | "feet",   # "feet": the plant collides only the soles (double support)
-     "knee_bend": 0.0,                   # rad: start and hold a crouched posture (double support)
+     "knee_bend": 0.0,                   # rad: start and hold a crouch from the home posture (< 0: stretch)
      "plant_impl": "jax" | "warp",       # MJX implementation of the plant (warp: float32, warp-lang)
      "stop_at_fall": false}              # true: a rollout stops simulating once it has fallen
 
@@ -207,8 +207,9 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
         raise E.DesignError(f"plant_contacts 'feet' is for double_support; {d['experiment']} needs the arms' "
                             "contacts with the table")
     bend = design.get("knee_bend", 0.0)
-    if isinstance(bend, bool) or not isinstance(bend, (int, float)) or not np.isfinite(bend) or bend < 0:
-        raise E.DesignError(f"knee_bend {bend!r}: an angle >= 0 in rad (0: the home posture, straight legs)")
+    if isinstance(bend, bool) or not isinstance(bend, (int, float)) or not np.isfinite(bend):
+        raise E.DesignError(f"knee_bend {bend!r}: an angle in rad, a crouch from the home posture (negative: "
+                            "stretched towards straight legs; 0: none)")
     if bend:  # (absent when 0: the designs written before it keep their hash)
         if d["experiment"] != "double_support":
             raise E.DesignError(f"knee_bend is for double_support; {d['experiment']} starts from its own posture")
@@ -265,9 +266,9 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
 def expand_design(d: dict) -> dict:
     """The table of a normalized design: ``{name: (n,) float64}`` for every parameter, plus
     ``index`` (n,) int64 (:func:`wbc_jax.sim.sweep.expand_table`)."""
-    from experiments.sweep_loop import PARAMETERS
+    from experiments.sweep_loop import parameters_for
 
-    return expand_table(d, PARAMETERS)
+    return expand_table(d, parameters_for(d["robot"]))
 
 
 # --- execution ---------------------------------------------------------------------------------------
@@ -278,14 +279,14 @@ _CACHE = {}
 
 def check_knee_bend(d):
     """``DesignError`` before anything is written when the design's ``knee_bend`` does not fit
-    its robot (a leg joint pushed out of its range, or leg axes other than the iCub's)."""
+    its robot (a leg joint pushed out of its range, no ``[crouch]`` in its description)."""
     import wbc_jax
     from experiments.double_support import bent_knee_posture
     from wbc_jax.errors import DesignError, ModelError
 
-    m = wbc_jax.load_robot(d["robot"], scene="flat").mj_model
+    r = wbc_jax.load_robot(d["robot"], scene="flat")
     try:
-        bent_knee_posture(m, m.key_qpos[0], d["knee_bend"])
+        bent_knee_posture(r, r.mj_model.key_qpos[0], d["knee_bend"])
     except ModelError as e:
         raise DesignError(f"knee_bend {d['knee_bend']}: {e}") from None
 

@@ -44,7 +44,8 @@ PARAMETERS = {
                            strict_low=True),
     "com_damping_ratio": Parameter(1.0, "", "linear momentum damping K_d^h = 2 zeta omega", 0.0),
     "angular_damping": Parameter(10.0, "1/s", "angular momentum damping K_d^h (angular rows)", 0.0),
-    "posture_kp": Parameter(30.0, "1/s^2", "postural task stiffness (every joint)", 0.0),
+    "posture_kp": Parameter(30.0, "1/s^2", "postural task stiffness (every joint); default: the robot "
+                                          "description's [controller] posture_kp, else 30", 0.0),
     "posture_damping_ratio": Parameter(1.0, "", "postural damping kd = 2 zeta sqrt(kp)", 0.0),
     "com_amplitude": Parameter(0.02, "m", "CoM sinusoid amplitude A (eq. 18)"),
     "com_frequency": Parameter(0.15, "Hz", "CoM sinusoid frequency f_r (eq. 18)", 0.0),
@@ -71,6 +72,17 @@ PARAMETERS = {
     "motor_coeff_error": Parameter(0.0, "", "controller's motor coefficients = the plant's true ones x (1 + e)",
                                    -1.0, strict_low=True, needs="motor"),
 }
+
+
+def parameters_for(robot) -> dict:
+    """:data:`PARAMETERS` with the defaults of ``robot`` (a name or model path): the posture
+    stiffness of its description's ``[controller]`` table where it has one."""
+    from wbc_jax.robot.loading import controller_defaults
+
+    kp = controller_defaults(robot).get("posture_kp")
+    if kp is None:
+        return PARAMETERS
+    return dict(PARAMETERS, posture_kp=PARAMETERS["posture_kp"]._replace(default=kp))
 
 # per-rollout metrics (the columns of a sweep's results besides the parameters); NaN marks a
 # metric that does not apply (e.g. the estimator error under ideal actuation)

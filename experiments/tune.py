@@ -53,7 +53,7 @@ import numpy as np
 from wbc_jax._jsonfile import write_report
 
 GAINS = ("com_omega", "com_damping_ratio", "angular_damping", "posture_kp", "posture_damping_ratio")
-HAND_GAINS = (8.0, 1.0, 10.0, 30.0, 1.0)
+HAND_GAINS = (8.0, 1.0, 10.0, 30.0, 1.0)  # the sweep's defaults (posture_kp: see hand_gains)
 COM_SCALE = 0.01
 MARGIN_0, MARGIN_S = 0.02, 0.002
 SOLVER_ITERATIONS = 4  # constraint-solver iterations of the differentiated plant (see scan_solver)
@@ -80,6 +80,16 @@ class LossReducer:
 
     def finalize(self, a):
         return dict(com=a["com"] / a["n"], cop=a["cop"] / a["n"])
+
+
+def hand_gains(robot) -> tuple:
+    """The gains the tuning starts from: :data:`HAND_GAINS`, with the posture stiffness of the
+    robot's description (``[controller] posture_kp``) where it gives one."""
+    from experiments.sweep_loop import parameters_for
+
+    g = dict(zip(GAINS, HAND_GAINS))
+    g["posture_kp"] = float(parameters_for(robot)["posture_kp"].default)
+    return tuple(g[k] for k in GAINS)
 
 
 def model_rows(n, seed, dtype):
@@ -194,10 +204,11 @@ def run(args):
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     dtype = jnp.float32 if args.float32 else jnp.float64
-    res = dict(gains=list(GAINS), hand_gains=list(HAND_GAINS), device=jax.devices()[0].device_kind,
+    hand = hand_gains(args.robot)
+    res = dict(gains=list(GAINS), hand_gains=list(hand), device=jax.devices()[0].device_kind,
                jax=jax.__version__, dtype=str(jnp.dtype(dtype)), duration_s=args.duration, batch=args.batch,
                heldout=args.heldout, clip_by_global_norm=args.clip, lr=args.lr, steps=args.steps)
-    theta0 = jnp.log(jnp.asarray(HAND_GAINS, dtype))
+    theta0 = jnp.log(jnp.asarray(hand, dtype))
     train = model_rows(args.batch, 1, dtype)
     # 1. finite-difference check on a short horizon
     fb = tune_base(args.robot, args.fd_duration, dtype, settle=0.0)

@@ -179,7 +179,7 @@ def run_notebook(path, results, monkeypatch):
 FILE_ORDER = ("test_cli.py", "test_sweep.py", "test_identification.py", "test_stop_at_fall.py",
               "test_dynamics_identities.py", "test_closed_loop_actuation.py", "test_motor_fitting.py",
               "test_control.py", "test_controller.py", "test_talos_closed_loop.py", "test_estimation.py", "test_counterexample.py",
-              "test_qp_tsid.py", "test_layers.py", "test_docs.py", "test_talos_reference.py",
+              "test_qp_tsid.py", "test_cli_studies.py", "test_layers.py", "test_docs.py", "test_talos_reference.py",
               "test_contacts.py", "test_qp.py", "test_warp_plant.py", "test_models.py", "test_errors.py",
               "test_dynamics_reference.py", "test_actuation.py", "test_sweep_engine.py")
 

@@ -1,10 +1,13 @@
-"""``wbc-jax bench dynamics|closed-loop|identification|loop-components``: the benchmarks, each
-forwarded to its module's ``main`` and writing its JSON and ``run.json`` into ``--out``."""
+"""``wbc-jax bench dynamics|closed-loop|identification|loop-components|qp|qp-float32-accuracy|
+sweep-baseline|report``: the benchmarks, each forwarded to its module's ``main`` and writing its
+JSON and ``run.json`` into ``--out``; ``report`` prints (and writes) the Markdown table of
+``bench dynamics`` results."""
 
 from __future__ import annotations
 
-from wbc_jax_cli.common import (EXIT_USAGE, CliError, Parser, add_common, add_robot, apply_device_and_precision,
-                                call_main, check_robot, check_with, epilog, out_dir, positive, run_recorded)
+from wbc_jax_cli.common import (EXIT_INPUT, EXIT_OK, EXIT_USAGE, CliError, Parser, add_common, add_device, add_robot,
+                                apply_device_and_precision, call_main, check_file, check_robot, check_with, counts,
+                                epilog, finite, out_dir, out_file, positive, record_beside, run_recorded)
 
 
 def _bench_dynamics(args, argv):
@@ -84,10 +87,133 @@ def _bench_loop_components(args, argv):
     return run_recorded(out, argv, args, job)
 
 
+def _bench_qp(args, argv):
+    check_robot(args.robot)
+    counts(args, "batch", "ablate_iters", "warm_iters")
+    positive(args, "iters", "repeats")
+    if args.ablate_bounds and not args.ablate_iters:
+        raise CliError("--ablate-bounds repeats the iteration ablation: it needs --ablate-iters", EXIT_USAGE)
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import qp_benchmark
+
+        fwd = ["--robot", args.robot, "--batch", *map(str, args.batch), "--iters", str(args.iters),
+               "--repeats", str(args.repeats), "--out", str(out / "qp_benchmark.json")]
+        if args.feet:
+            fwd += ["--feet", *args.feet]
+        if args.precision == "float32":
+            fwd.append("--float32")
+        if args.ablate_iters:
+            fwd += ["--ablate-iters", *map(str, args.ablate_iters)] + (["--ablate-bounds"] if args.ablate_bounds
+                                                                        else [])
+        if args.warm_iters:
+            fwd += ["--warm-iters", *map(str, args.warm_iters)]
+        return call_main(qp_benchmark.main, fwd), {"results": "qp_benchmark.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _bench_qp_float32_accuracy(args, argv):
+    check_robot(args.robot)
+    positive(args, "batch", "iters", "chunk")
+    positive(args, "seed", allow_zero=("seed",))
+    from wbc_jax.control.qp_tsid import QPTSIDWeights
+
+    for option, name in (("--force-reg", "force_reg"), ("--internal-force-reg", "internal_force_reg")):
+        if getattr(args, name) is not None:
+            try:
+                QPTSIDWeights.check(name, getattr(args, name))
+            except ValueError as e:
+                raise CliError(f"{option}: {e}", EXIT_USAGE) from None
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import qp_float32_accuracy
+
+        fwd = ["--robot", args.robot, "--batch", str(args.batch), "--iters", str(args.iters), "--chunk",
+               str(args.chunk), "--out", str(out / "qp_float32_accuracy.json")]
+        for flag in ("seed", "force_reg", "internal_force_reg"):
+            if getattr(args, flag) is not None:
+                fwd += ["--" + flag.replace("_", "-"), str(getattr(args, flag))]
+        if args.feet:
+            fwd += ["--feet", *args.feet]
+        return call_main(qp_float32_accuracy.main, fwd), {"results": "qp_float32_accuracy.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _bench_sweep_baseline(args, argv):
+    positive(args, "size", "rollouts", "duration")
+    finite(args, "duration")
+    if args.design != "default":
+        check_file(args.design, "design file")
+    if args.robot is not None:
+        check_robot(args.robot)
+    from experiments.sweep import load_design, normalize_design
+    from wbc_jax.errors import WbcError
+
+    try:  # the design checked before anything is written, as wbc-jax sweep does
+        d = normalize_design(load_design(args.design), size=args.size, duration=args.duration, robot=args.robot)
+        if d.get("knee_bend"):
+            from experiments.sweep import check_knee_bend
+
+            check_knee_bend(d)
+    except WbcError as e:
+        raise CliError(str(e), EXIT_INPUT) from None
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import sweep_baseline
+
+        fwd = ["--design", args.design, "--rollouts", str(args.rollouts), "--out", str(out / "sweep_baseline.json")]
+        for flag in ("size", "duration", "robot"):
+            if getattr(args, flag) is not None:
+                fwd += ["--" + flag, str(getattr(args, flag))]
+        return call_main(sweep_baseline.main, fwd), {"results": "sweep_baseline.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _bench_report(args, argv):
+    import json
+
+    from experiments import report
+
+    tables = []
+    for f in args.files:
+        path = check_file(f, "benchmark JSON")
+        try:
+            tables.append(report.dynamics_table(json.loads(path.read_text())))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise CliError(f"{path}: not valid JSON ({e})", EXIT_INPUT) from None
+        except (KeyError, TypeError, ValueError) as e:
+            raise CliError(f"{path}: not a report of wbc-jax bench dynamics ({type(e).__name__}: {e})",
+                           EXIT_INPUT) from None
+    text = "\n\n".join(tables) + "\n"
+    if args.out is None:
+        print(text, end="")
+        return EXIT_OK
+    out = out_file(args.out)
+    folder, rec = record_beside(out)
+
+    def job():
+        out.write_text(text)
+        print(text, end="")
+        print(f"wrote {out}")
+        return EXIT_OK, {"written": out.name}
+
+    return run_recorded(folder, argv, args, job, record_name=rec)
+
+
 def register(sub):
     """Add ``bench`` and its benchmarks to the subcommands ``sub`` of ``wbc-jax``."""
-    pb = sub.add_parser("bench", help="benchmarks: dynamics, closed loop, identification, loop components",
-                        description="Benchmarks; each writes its JSON and run.json into --out.")
+    pb = sub.add_parser("bench", help="benchmarks: dynamics, closed loop, identification, loop components, the QP "
+                                      "controller, the MuJoCo C baseline of a sweep",
+                        description="Benchmarks; each writes its JSON and run.json into --out (report prints "
+                                    "the Markdown tables of bench dynamics results).")
     bs = pb.add_subparsers(dest="bench", metavar="BENCHMARK", parser_class=Parser)
     p = bs.add_parser("dynamics", help="jit(vmap(whole_body_bundle)) against mjx.forward",
                       description="Time the whole-body bundle (M, h, sole Jacobians, centroidal matrix) against "
@@ -145,3 +271,81 @@ def register(sub):
                    "control_step, svd_18x50, ...); default all")
     add_common(p, "results/bench_loop_components", batch=False, seed=False)
     p.set_defaults(func=_bench_loop_components)
+    p = bs.add_parser("qp", help="the QP controller: per-step solve time at batch 1, per-robot throughput",
+                      description="Time the two-foot QP-TSID at random states near the home posture: the solve "
+                                  "alone and the whole controller step (model quantities, building the QP, "
+                                  "solving it), unbatched and jit(vmap) at several batch sizes "
+                                  "(experiments.qp_benchmark).",
+                      epilog=epilog("wbc-jax bench qp --batch 1 16 --out results/bench_qp",
+                                    "Writes OUT/qp_benchmark.json (rewritten after every measurement) and "
+                                    "OUT/run.json."))
+    add_robot(p)
+    p.add_argument("--feet", nargs=2, default=None, metavar="FRAME",
+                   help="the two foot contacts (default: the robot description's foot contacts)")
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096],
+                   help="batch sizes (default 1 4 16 64 256 1024 4096)")
+    p.add_argument("--iters", type=int, default=30, help="interior-point iterations per solve (default 30)")
+    p.add_argument("--repeats", type=int, default=20,
+                   help="timed calls per measurement, the median kept (default 20; 100 for the unbatched calls)")
+    p.add_argument("--ablate-iters", type=int, nargs="+", default=[], metavar="K",
+                   help="also time the solve at the largest batch with K iterations (fixed part and cost per "
+                        "iteration)")
+    p.add_argument("--ablate-bounds", action="store_true",
+                   help="repeat the iteration ablation with the torque limits as dense rows")
+    p.add_argument("--warm-iters", type=int, nargs="+", default=[], metavar="K",
+                   help="also time, at the largest batch, warm-started solves and steps one control period later "
+                        "with K iterations")
+    add_common(p, "results/bench_qp", batch=False, seed=False)
+    p.set_defaults(func=_bench_qp)
+    p = bs.add_parser("qp-float32-accuracy", help="how far the QP controller's float32 torques are from float64",
+                      description="Solve the benchmark's QP-TSID problems in float64, rounded to float32 and built "
+                                  "in float32; torque, acceleration and force errors, cost excess, constraint "
+                                  "residuals (experiments.qp_float32_accuracy). Runs both precisions.",
+                      epilog=epilog("wbc-jax bench qp-float32-accuracy --batch 16 --out "
+                                    "results/bench_qp_float32_accuracy",
+                                    "Writes OUT/qp_float32_accuracy.json and OUT/run.json."))
+    add_robot(p)
+    p.add_argument("--feet", nargs=2, default=None, metavar="FRAME",
+                   help="the two foot contacts (default: the robot description's foot contacts)")
+    p.add_argument("--batch", type=int, default=64, help="random problems solved (default 64)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the random states (default: the batch size, as in bench qp)")
+    p.add_argument("--iters", type=int, default=30, help="interior-point iterations per solve (default 30)")
+    p.add_argument("--chunk", type=int, default=16, help="problems per vmapped chunk (default 16)")
+    p.add_argument("--force-reg", type=float, default=None,
+                   help="the force regularization weight w_f (> 0; default QPTSIDWeights' 1e-4)")
+    p.add_argument("--internal-force-reg", type=float, default=None,
+                   help="the weight w_i of the feet's internal wrench (>= 0; default QPTSIDWeights' 0)")
+    p.add_argument("--out", default="results/bench_qp_float32_accuracy",
+                   help="output folder (default results/bench_qp_float32_accuracy)")
+    add_device(p)
+    p.set_defaults(func=_bench_qp_float32_accuracy)
+    p = bs.add_parser("sweep-baseline", help="the MuJoCo C Python loop baseline of a sweep (robot-s per wall-s)",
+                      description="The first rollouts of a sweep design one after the other in a plain Python "
+                                  "loop over MuJoCo C mj_step on the CPU, with the same controller jitted once "
+                                  "(experiments.sweep_baseline): robot-seconds per wall-second and the "
+                                  "constraint-solver iterations per plant step.",
+                      epilog=epilog("wbc-jax bench sweep-baseline --design default --size 8 --rollouts 2 --duration "
+                                    "2 --out results/bench_sweep_baseline",
+                                    "Writes OUT/sweep_baseline.json and OUT/run.json. Runs on the CPU, in the "
+                                    "design's precision (wbc-jax sweep --baseline-rollouts R adds the same to a "
+                                    "sweep's summary)."))
+    p.add_argument("--design", default="default", help="'default' or a design JSON file (as for wbc-jax sweep)")
+    p.add_argument("--size", type=int, default=None, help="rollouts of the design (default: the design's)")
+    p.add_argument("--rollouts", type=int, default=2, help="rollouts run, the first of the design (default 2)")
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds per rollout (default: the design's)")
+    p.add_argument("--robot", default=None,
+                   help="robot name (wbc-jax models list) or a generated .xml / .urdf path (default: the design's)")
+    p.add_argument("--out", default="results/bench_sweep_baseline",
+                   help="output folder (default results/bench_sweep_baseline)")
+    p.set_defaults(func=_bench_sweep_baseline)
+    p = bs.add_parser("report", help="the Markdown table of bench dynamics results",
+                      description="Format the JSON of wbc-jax bench dynamics (dynamics_benchmark.json) as Markdown "
+                                  "tables, as in docs/results (experiments.report).",
+                      epilog=epilog("wbc-jax bench report experiments/measured/h100-2026-12-22/"
+                                    "dynamics_benchmark_h100.json",
+                                    "Prints the tables; with --out FILE.md also writes them there and "
+                                    "<stem>.run.json beside it."))
+    p.add_argument("files", nargs="+", metavar="FILE", help="JSON written by wbc-jax bench dynamics")
+    p.add_argument("--out", default=None, help="also write the tables to this Markdown file")
+    p.set_defaults(func=_bench_report)

@@ -122,6 +122,26 @@ def positive(args, *names, allow_zero=()):
                            EXIT_USAGE)
 
 
+def finite(args, *names):
+    """Each option ``names`` (a number or a list of numbers; ``None``: not given) is finite."""
+    import math
+
+    for n in names:
+        v = getattr(args, n, None)
+        for x in (v if isinstance(v, (list, tuple)) else () if v is None else (v,)):
+            if not math.isfinite(x):
+                raise CliError(f"--{n.replace('_', '-')} must be a finite number, got {x}", EXIT_USAGE)
+
+
+def counts(args, *names):
+    """Each option ``names`` (a list of integers, e.g. batch sizes or iteration counts) holds
+    numbers >= 1 only."""
+    for n in names:
+        bad = [x for x in (getattr(args, n, None) or ()) if x < 1]
+        if bad:
+            raise CliError(f"--{n.replace('_', '-')} takes numbers >= 1, got {' '.join(map(str, bad))}", EXIT_USAGE)
+
+
 def check_with(check, *args):
     """``check(*args)``'s ``ValueError`` as a usage error."""
     try:

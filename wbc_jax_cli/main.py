@@ -6,9 +6,16 @@
     wbc-jax run counterexample              Appendix B: global CoP inside while both feet tip
     wbc-jax run actuation-study             motor coefficients in the closed loop (eq. 3-4)
     wbc-jax run estimation-noise            external-wrench estimation under F/T noise
+    wbc-jax run identified-model-study      the closed loop with CAD, identified and true models
+    wbc-jax run qp-vs-analytic              a low-friction case only the QP controller handles
+    wbc-jax run qp-force-reg                the QP's force regularization weight in the closed loop
+    wbc-jax run tune                        gradient tuning of the gains through the closed loop
     wbc-jax sweep                           a batched parameter sweep from a design file
     wbc-jax identify simulate-dataset|inertial|simulate-log|motors
     wbc-jax bench dynamics|closed-loop|identification|loop-components
+    wbc-jax bench qp|qp-float32-accuracy    the QP controller's speed and float32 accuracy
+    wbc-jax bench sweep-baseline            the MuJoCo C Python-loop baseline of a sweep
+    wbc-jax bench report FILE...            Markdown tables of bench dynamics results
     wbc-jax render RUN_DIR                  filmstrip PNG and GIF of a saved rollout
 
 Every job writes into its own output folder (``--out``): its results (``metrics.json`` or the

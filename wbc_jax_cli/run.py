@@ -1,5 +1,6 @@
-"""``wbc-jax run double-support|four-contacts|counterexample|actuation-study|estimation-noise``:
-the paper's experiments and the project's studies, each into its own output folder.
+"""``wbc-jax run double-support|four-contacts|counterexample|actuation-study|estimation-noise|
+identified-model-study|qp-vs-analytic|qp-force-reg|tune``: the paper's experiments and the
+project's studies, each into its own output folder.
 
 Every job prints a short summary of its headline results and, last, ``results in <out dir>``;
 the folder holds them all (``metrics.json`` or the study's JSON, plots, logs, ``run.json``).
@@ -11,8 +12,8 @@ import json
 import sys
 
 from wbc_jax_cli.common import (EXIT_FAILED, EXIT_INPUT, EXIT_OK, EXIT_USAGE, CliError, Parser, add_common,
-                                add_progress, add_robot, apply_device_and_precision, check_file, check_robot,
-                                check_with, epilog, out_dir, positive, run_recorded)
+                                add_progress, add_robot, apply_device_and_precision, call_main, check_file,
+                                check_robot, check_with, epilog, finite, out_dir, positive, run_recorded)
 
 # --- the summary of a closed-loop run -----------------------------------------------------------------
 
@@ -175,6 +176,111 @@ def _run_estimation_noise(args, argv):
     return run_recorded(out, argv, args, job)
 
 
+def _run_identified_model_study(args, argv):
+    check_robot(args.robot)
+    positive(args, "samples")
+    positive(args, "contact_cases", allow_zero=("contact_cases",))
+    from experiments.double_support import check_duration
+
+    check_with(check_duration, args.duration)
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import identified_model_study
+
+        fwd = ["--robot", args.robot, "--samples", str(args.samples), "--duration", str(args.duration),
+               "--seed", str(args.seed), "--contact-cases", str(args.contact_cases), "--out", str(out)]
+        code = call_main(identified_model_study.main, fwd)
+        print(f"results in {out}")
+        return code, {"results": "closed_loop_study.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+QP_VS_ANALYTIC_CONTROLLERS = ("analytic", "qp")
+
+
+def _run_qp_vs_analytic(args, argv):
+    check_robot(args.robot)
+    finite(args, "amplitude", "frequency", "friction", "duration")
+    positive(args, "frequency", "friction")
+    positive(args, "amplitude", allow_zero=("amplitude",))
+    from experiments.double_support import check_duration, check_qp_iters
+
+    check_with(check_duration, args.duration)
+    check_with(check_qp_iters, args.qp_iters)
+    ctrls = args.controllers.split(",")
+    bad = [c for c in ctrls if c not in QP_VS_ANALYTIC_CONTROLLERS]
+    if bad or len(set(ctrls)) != len(ctrls):
+        raise CliError(f"--controllers {args.controllers!r}: a comma-separated list of distinct controllers among "
+                       f"{', '.join(QP_VS_ANALYTIC_CONTROLLERS)}", EXIT_USAGE)
+    if args.qp_iters is not None and "qp" not in ctrls:
+        raise CliError("--qp-iters sets the QP controller's iterations: it needs qp in --controllers", EXIT_USAGE)
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import qp_vs_analytic
+
+        fwd = ["--robot", args.robot, "--amplitude", str(args.amplitude), "--frequency", str(args.frequency),
+               "--friction", str(args.friction), "--duration", str(args.duration), "--controllers",
+               ",".join(ctrls), "--out", str(out)] + (["--qp-iters", str(args.qp_iters)] if args.qp_iters else [])
+        code = call_main(qp_vs_analytic.main, fwd)
+        print(f"results in {out}")
+        return code, {"results": "qp_vs_analytic.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _run_qp_force_reg(args, argv):
+    finite(args, "duration")
+    if not args.duration > 1.0:
+        raise CliError(f"--duration must exceed the 1 s settling, got {args.duration:g}", EXIT_USAGE)
+    from wbc_jax.control.qp_tsid import QPTSIDWeights
+
+    for v in args.values:
+        try:
+            QPTSIDWeights.check(args.weight, v)
+        except ValueError as e:
+            raise CliError(f"--values: {e}", EXIT_USAGE) from None
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import qp_force_reg
+
+        fwd = ["--values", *map(str, args.values), "--duration", str(args.duration), "--weight", args.weight,
+               "--precision", args.precision, "--out", str(out)]
+        code = call_main(qp_force_reg.main, fwd)
+        print(f"results in {out}")
+        return code, {"results": f"qp_{args.weight}_{args.precision}.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
+def _run_tune(args, argv):
+    check_robot(args.robot)
+    finite(args, "duration", "fd_duration", "lr", "clip")
+    positive(args, "duration", "fd_duration", "batch", "heldout", "steps", "lr", "clip")
+    apply_device_and_precision(args)
+    out = out_dir(args.out)
+
+    def job():
+        from experiments import tune
+
+        fwd = ["--robot", args.robot, "--out", str(out)]
+        for k in ("duration", "fd_duration", "batch", "heldout", "steps", "lr", "clip"):
+            fwd += ["--" + k.replace("_", "-"), str(getattr(args, k))]
+        if args.precision == "float32":
+            fwd.append("--float32")
+        code = call_main(tune.main, fwd)
+        print(f"results in {out}")
+        return code, {"results": "tune.json"}
+
+    return run_recorded(out, argv, args, job)
+
+
 # --- the parser --------------------------------------------------------------------------------------
 
 def register(sub):
@@ -247,3 +353,81 @@ def register(sub):
     p.add_argument("--sigma-torque", type=float, default=0.02, help="F/T torque noise std, N m")
     add_common(p, "results/estimation_noise", batch=False, precisions=("float64",))
     p.set_defaults(func=_run_estimation_noise)
+    p = rs.add_parser("identified-model-study", help="the closed loop with CAD, identified and true controller "
+                                                     "models on one perturbed plant",
+                      description="Identify the inertial parameters of a perturbed plant from simulated pole "
+                                  "excitation (F/T only, F/T and base wrench), then run the double-support "
+                                  "experiment with the CAD, identified and true models as the controller's, and "
+                                  "the contact-wrench estimation with each (experiments.identified_model_study).",
+                      epilog=epilog("wbc-jax run identified-model-study --samples 2000 --duration 5 --out "
+                                    "results/identified_model_study",
+                                    "Writes OUT/closed_loop_study.json, the parameter files OUT/identified_ft.json, "
+                                    "OUT/identified_ft_base.json, OUT/true.json and OUT/run.json; prints a table. "
+                                    "--seed: the plant's perturbation from seed + 1, excitation k from 1000 seed + "
+                                    "k, noise from seed + 2."))
+    add_robot(p)
+    p.add_argument("--samples", type=int, default=4000,
+                   help="pole excitation samples (100 Hz) to identify from (default 4000)")
+    p.add_argument("--duration", type=float, default=21.5, help="simulated seconds of double support (default 21.5)")
+    p.add_argument("--contact-cases", type=int, default=200,
+                   help="cases of the contact-wrench estimation check (default 200; 0: no check)")
+    add_common(p, "results/identified_model_study", batch=False, precisions=("float64",))
+    p.set_defaults(func=_run_identified_model_study)
+    p = rs.add_parser("qp-vs-analytic", help="a low-friction, large-amplitude case the analytic controller cannot "
+                                             "handle and the QP controller can",
+                      description="Double support with a large lateral CoM sinusoid (A = 0.06 m) on a low-friction "
+                                  "floor (mu = 0.3), with the analytic and the QP controller on the same plant, "
+                                  "references and horizon (experiments.qp_vs_analytic).",
+                      epilog=epilog("wbc-jax run qp-vs-analytic --out results/qp_vs_analytic",
+                                    "Writes OUT/qp_vs_analytic.json (per controller: CoP margins, friction-cone "
+                                    "ratios, fall time, 0.5 s windows), OUT/logs_<controller>.npz and OUT/run.json. "
+                                    "Runs in float64."))
+    add_robot(p)
+    p.add_argument("--amplitude", type=float, default=0.06, help="CoM sinusoid amplitude, m (default 0.06)")
+    p.add_argument("--frequency", type=float, default=0.15, help="CoM sinusoid frequency, Hz (default 0.15)")
+    p.add_argument("--friction", type=float, default=0.3,
+                   help="friction coefficient of every plant geom and of the QP's cones (default 0.3)")
+    p.add_argument("--duration", type=float, default=3.0,
+                   help="simulated seconds (default 3: 1 s settling and the sinusoid's first peak)")
+    p.add_argument("--controllers", default="analytic,qp", help="comma-separated controllers run (default analytic,qp)")
+    p.add_argument("--qp-iters", type=int, default=None,
+                   help="interior-point iterations of the QP controller per control step (default: the loop's 25)")
+    add_common(p, "results/qp_vs_analytic", batch=False, seed=False, precisions=("float64",))
+    p.set_defaults(func=_run_qp_vs_analytic)
+    p = rs.add_parser("qp-force-reg", help="the QP controller's force regularization weight in the closed loop",
+                      description="One closed-loop rollout of the QP controller per value of the force "
+                                  "regularization weight w_f (or of the internal-wrench weight w_i), in one vmap, "
+                                  "in three cases: the paper's sinusoid, low friction, four contacts "
+                                  "(experiments.qp_force_reg). Runs on iCubGazeboV2_5.",
+                      epilog=epilog("wbc-jax run qp-force-reg --values 1e-4 1e-2 --out results/qp_force_reg",
+                                    "Writes OUT/qp_<weight>_<precision>.json, the torque logs OUT/tau_*.npz and "
+                                    "OUT/run.json; once both precisions ran into OUT, the float32 run also reports "
+                                    "its torques' distance from the float64 ones."))
+    p.add_argument("--values", type=float, nargs="+", default=[1e-4, 1e-3, 1e-2],
+                   help="values of the weight, one rollout each (default 1e-4 1e-3 1e-2)")
+    p.add_argument("--weight", choices=("force_reg", "internal_force_reg"), default="force_reg",
+                   help="the weight the values set: force_reg (w_f, default) or internal_force_reg (w_i)")
+    p.add_argument("--duration", type=float, default=4.0, help="simulated seconds of the paper case (> 1; default 4)")
+    add_common(p, "results/qp_force_reg", batch=False, seed=False)
+    p.set_defaults(func=_run_qp_force_reg)
+    p = rs.add_parser("tune", help="gradient tuning of the controller gains through the closed loop",
+                      description="Tune five controller gains (log-parametrized) by jax.grad through the closed loop "
+                                  "(MJX plant) of CoM tracking and a CoP-margin hinge, averaged over randomized "
+                                  "controller models, with optax Adam; held-out models before and after, and the "
+                                  "gradient checked against central differences (experiments.tune).",
+                      epilog=epilog("wbc-jax run tune --duration 0.3 --batch 2 --heldout 2 --steps 4 --out "
+                                    "results/tune",
+                                    "Writes OUT/tune.json (gains before and after, training curve, held-out losses, "
+                                    "the finite-difference check) and OUT/run.json. Reverse mode through the MJX "
+                                    "loop compiles for minutes on a CPU."))
+    add_robot(p)
+    p.add_argument("--duration", type=float, default=1.5, help="simulated seconds per training rollout (default 1.5)")
+    p.add_argument("--fd-duration", type=float, default=0.05,
+                   help="simulated seconds of the finite-difference check (default 0.05)")
+    p.add_argument("--batch", type=int, default=8, help="randomized controller models of the training loss (default 8)")
+    p.add_argument("--heldout", type=int, default=16, help="held-out randomized models (default 16)")
+    p.add_argument("--steps", type=int, default=30, help="optimizer steps (default 30)")
+    p.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (default 0.05)")
+    p.add_argument("--clip", type=float, default=1.0, help="gradient clipping by global norm (default 1.0)")
+    add_common(p, "results/tune", batch=False, seed=False)
+    p.set_defaults(func=_run_tune)

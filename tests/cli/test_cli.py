@@ -195,7 +195,8 @@ def test_parser_every_option_has_a_help_text():
 def test_parser_float64_only_jobs_offer_only_float64():
     """The jobs whose experiment forces x64 take ``--precision float64`` only; the others both."""
     only64 = {("run", "four-contacts"), ("run", "counterexample"), ("run", "actuation-study"),
-              ("run", "estimation-noise"), ("bench", "identification")}
+              ("run", "estimation-noise"), ("run", "identified-model-study"), ("run", "qp-vs-analytic"),
+              ("bench", "identification")}
     for path, p in _parsers(cli.build_parser()):
         for a in p._actions:
             if "--precision" in a.option_strings:
@@ -462,8 +463,8 @@ def _bad_cases(tmp):
          "--qp-joint-limits bounds the QP controller's accelerations: it needs --controller qp"),
         (["run", "double-support", "--controller", "qp", "--qp-joint-limits", "0", "--out", tmp / "a"],
          cli.EXIT_USAGE, "--qp-joint-limits must be a horizon > 0"),
-        (["run", "double-support", "--knee-bend", "-0.2", "--out", tmp / "a"], cli.EXIT_USAGE, "--knee-bend -0.2"),
-        (["run", "double-support", "--knee-bend", "1.4", "--out", tmp / "a"], cli.EXIT_USAGE, "l_ankle_pitch"),
+        (["run", "double-support", "--knee-bend", "-0.6", "--out", tmp / "a"], cli.EXIT_USAGE, "--knee-bend -0.6"),
+        (["run", "double-support", "--knee-bend", "1.0", "--out", tmp / "a"], cli.EXIT_USAGE, "l_ankle_pitch"),
         (["run", "double-support", "--no-such-option"], cli.EXIT_USAGE, "unrecognized"),
         (["bench", "dynamics", "--batch", "0", "--out", tmp / "a"], cli.EXIT_USAGE, "--batch"),
         (["bench", "loop-components", "--cases", "plant_step,svd_7x7", "--out", tmp / "a"], cli.EXIT_USAGE,

@@ -113,22 +113,33 @@ def test_shipped_fast_feet_design_combines_the_capped_solver_and_the_feet_contac
     assert both["plant_contacts"] == feet["plant_contacts"] and fast["plant_contacts"] == "all"
 
 
-def test_bent_knees_design_is_the_default_study_from_the_crouched_posture():
-    """``default_bent_knees.json`` is the default study with ``knee_bend`` 0.4: its base starts
-    from, and its posture task holds, the posture of ``bent_knee_posture``; a design without the
-    key keeps the hash it had before the key existed (no ``knee_bend`` in its normalized form)."""
+def test_default_study_holds_the_home_posture_and_the_straight_knee_design_the_old_one():
+    """The default study's rollouts start from, and their posture task holds, the iCub's home
+    posture (knees bent) with the posture stiffness of its description (300 s^-2), the sweep
+    table's default too; ``default_straight_knees.json`` is the same study stretched to straight
+    knees (``knee_bend`` -0.4) at 30 s^-2, the defaults before the description set them; a
+    design without ``knee_bend`` keeps its hash (no key in its normalized form)."""
     from experiments.double_support import bent_knee_posture
     from experiments.sweep_loop import BaseSpec, make_base
 
-    path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_bent_knees.json"
-    bent, default = sweep.normalize_design(sweep.load_design(str(path))), sweep.normalize_design(sweep.load_design("default"))
-    assert bent["knee_bend"] == 0.4 and "knee_bend" not in default
-    assert {k: bent[k] for k in default if k != "name"} == {k: default[k] for k in default if k != "name"}
-    assert sweep.design_hash(bent) != sweep.design_hash(default)
-    e = make_base(BaseSpec(duration=1.5, dtype="float64", knee_bend=0.4))
-    m = e["plant"].mj_model
-    np.testing.assert_array_equal(e["qpos0"], bent_knee_posture(m, m.key_qpos[0], 0.4))
+    path = Path(__file__).resolve().parents[2] / "experiments" / "designs" / "default_straight_knees.json"
+    straight = sweep.normalize_design(sweep.load_design(str(path)))
+    default = sweep.normalize_design(sweep.load_design("default"))
+    assert straight["knee_bend"] == -0.4 and "knee_bend" not in default
+    assert straight["fixed"]["posture_kp"] == 30.0 and "posture_kp" not in default["fixed"]
+    assert {k: straight[k] for k in default if k not in ("name", "fixed")} == \
+        {k: default[k] for k in default if k not in ("name", "fixed")}
+    np.testing.assert_array_equal(sweep.expand_design(dict(default, size=4))["posture_kp"], 300.0)
+    np.testing.assert_array_equal(sweep.expand_design(dict(straight, size=4))["posture_kp"], 30.0)
+    e = make_base(BaseSpec(duration=1.5, dtype="float64"))
+    r = e["robot"]
+    np.testing.assert_array_equal(e["qpos0"], r.mj_model.key_qpos[0])
     np.testing.assert_allclose(np.asarray(e["params"].q_des), e["qpos0"][7:])
+    np.testing.assert_array_equal(np.asarray(e["params"].posture_kp), 300.0)
+    s = make_base(BaseSpec(duration=1.5, dtype="float64", knee_bend=-0.4))
+    np.testing.assert_array_equal(s["qpos0"], bent_knee_posture(r, r.mj_model.key_qpos[0], -0.4))
+    np.testing.assert_allclose(np.asarray(s["params"].q_des), s["qpos0"][7:])
+    assert s["qpos0"][7 + r.joint_index("l_knee")] == 0.0
 
 
 def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
@@ -190,11 +201,12 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
     ({"experiment": "four_contacts", "parameters": {"mass_error": [0.1]}, "plant_contacts": "feet"}, 1, DesignError,
      "needs the arms"),
     ({"kind": "random", "parameters": {"com_omega": {"loguniform": [0.0, 2.0]}}}, 3, DesignError, "com_omega"),
-    ({"parameters": {"mass_error": [0.1]}, "knee_bend": -0.1}, 1, DesignError, "knee_bend"),
+    ({"parameters": {"mass_error": [0.1]}, "knee_bend": float("inf")}, 1, DesignError, "knee_bend"),
     ({"parameters": {"mass_error": [0.1]}, "knee_bend": "0.4"}, 1, DesignError, "knee_bend"),
     ({"experiment": "four_contacts", "parameters": {"mass_error": [0.1]}, "knee_bend": 0.4}, 1, DesignError,
      "knee_bend is for double_support"),
-    ({"parameters": {"mass_error": [0.1]}, "knee_bend": 1.4}, 1, DesignError, "l_ankle_pitch"),
+    ({"parameters": {"mass_error": [0.1]}, "knee_bend": 1.0}, 1, DesignError, "l_ankle_pitch"),
+    ({"parameters": {"mass_error": [0.1]}, "knee_bend": -0.6}, 1, DesignError, "l_knee"),
 ])
 def test_bad_designs_are_refused(design, size, error, match, tmp_path):
     with pytest.raises(error, match=match):

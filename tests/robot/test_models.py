@@ -125,14 +125,23 @@ def test_sole_boxes_lie_on_the_contact_frames_and_robot_stands_on_the_floor(icub
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home"))
     mujoco.mj_forward(m, d)
+    heights = []
     for side in ("l", "r"):
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{side}_sole_box")
         s = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}_sole_contact")
         R = d.site_xmat[s].reshape(3, 3)
         local = R.T @ (d.geom_xpos[g] - d.site_xpos[s])
         assert abs(local[2] - m.geom_size[g][2]) < 1e-9  # bottom face in the contact plane
-        assert abs(d.site_xpos[s][2]) < 1e-9  # standing on the floor in the home posture
+        heights.append(d.site_xpos[s][2])
         assert 0.05 < 2 * m.geom_size[g][1] < 0.12 and 0.15 < 2 * m.geom_size[g][0] < 0.25  # iCub feet
+    # standing on the floor in the (bent-legged) home posture: the lower sole at z = 0; the other
+    # above it by what the URDF's legs differ (their links differ by about 0.1 mm, which the
+    # knee bend turns into about 21 um of height), as our own kinematics gives it
+    assert abs(min(heights)) < 1e-9
+    st = RobotState.from_mujoco(icub, d.qpos, d.qvel)
+    z = [float(np.asarray(D.frame_pose(icub, st, f"{side}_sole"))[2, 3]) for side in ("l", "r")]
+    assert abs((heights[0] - heights[1]) - (z[0] - z[1])) < 1e-9
+    assert 0 < max(heights) < 5e-5
     # a short simulation standing still: the feet touch the floor and nothing else does
     mujoco.mj_step(m, d, 5)
     floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")

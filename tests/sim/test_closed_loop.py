@@ -111,11 +111,36 @@ def test_posture_metrics_name_the_worst_joint_and_the_limits_reached(robot):
     assert still["posture_rms_error_rad"] is None and still["joints_at_limit"] == {}
 
 
+def test_home_posture_bends_the_knees_and_stands_on_the_floor(robot):
+    """The iCub's home keyframe is the description's [home]: knees at -0.4 rad, hip and ankle
+    pitch at +0.2 and -0.2 (0.47 rad from the knee's stretched stop), the feet flat, one sole on
+    the floor and the other 21 um above it (the two legs of the model differ), and the controller's posture stiffness of its [controller] table."""
+    import mujoco
+
+    m = robot.mj_model
+    q0 = m.key_qpos[0]
+    adr = {m.joint(j).name: m.jnt_qposadr[j] for j in range(m.njnt)}
+    for side in "lr":
+        assert (q0[adr[f"{side}_hip_pitch"]], q0[adr[f"{side}_knee"]], q0[adr[f"{side}_ankle_pitch"]]) == (0.2, -0.4, -0.2)
+        assert m.jnt_range[m.joint(f"{side}_knee").id, 1] - q0[adr[f"{side}_knee"]] > 0.45
+    d = mujoco.MjData(m)
+    d.qpos[:] = q0
+    mujoco.mj_forward(m, d)
+    feet = [m.body(f).id for f in ("l_foot", "r_foot")]
+    np.testing.assert_allclose(np.abs(d.xmat[feet][:, 8]), 1.0, atol=1e-12)  # foot z axes vertical: flat feet
+    soles = [g for g in range(m.ngeom) if m.geom_bodyid[g] in feet and m.geom_contype[g]]
+    floor = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
+    gap = [mujoco.mj_geomDistance(m, d, g, floor[0], 0.1, None) for g in soles]
+    assert abs(min(gap)) < 1e-12 and max(gap) < 2.5e-5  # the lower sole on the floor; the legs differ by 21 um
+    assert robot.controller_defaults == {"posture_kp": 300.0}
+
+
 def test_bent_knee_posture_keeps_the_feet_where_they_stood(robot):
-    """The crouched posture moves only the base and the leg pitch joints (knee -b, hip and ankle
-    pitch +b/2 and -b/2), keeps both feet's world poses (forward kinematics of MuJoCo C) to the
-    legs' own asymmetry, and so the soles on the ground; a negative bend or one that leaves a joint's range is refused,
-    naming the joint."""
+    """The crouch from the home posture moves only the base and the joints of the description's
+    [crouch] table (knee -b, hip and ankle pitch +b/2 and -b/2), keeps both feet's world poses
+    (forward kinematics of MuJoCo C) to the legs' own asymmetry, and so the soles on the ground;
+    a negative bend stretches the legs (-0.4: straight knees); a bend that leaves a joint's range
+    is refused, naming the joint, and so is any bend for a robot without a [crouch] table."""
     import mujoco
 
     from experiments.double_support import bent_knee_posture
@@ -123,35 +148,42 @@ def test_bent_knee_posture_keeps_the_feet_where_they_stood(robot):
 
     m = robot.mj_model
     q0 = m.key_qpos[0].copy()
-    q = bent_knee_posture(m, q0, 0.4)
     adr = {m.joint(j).name: m.jnt_qposadr[j] for j in range(m.njnt)}
-    expected = q0.copy()
-    for side in "lr":
-        for joint, delta in (("hip_pitch", 0.2), ("knee", -0.4), ("ankle_pitch", -0.2)):
-            expected[adr[f"{side}_{joint}"]] += delta
-    np.testing.assert_allclose(q[7:], expected[7:], atol=1e-15)
-    np.testing.assert_array_equal(q[3:7], q0[3:7])
-    assert q[2] < q0[2] - 5e-3  # the base comes down as the legs crouch
-    d0, d1 = mujoco.MjData(m), mujoco.MjData(m)
-    d0.qpos[:], d1.qpos[:] = q0, q
-    for d in (d0, d1):
-        mujoco.mj_forward(m, d)
-    feet = [m.body(f).id for f in ("l_foot", "r_foot")]
-    moved = d1.xpos[feet] - d0.xpos[feet]
-    np.testing.assert_allclose(moved.mean(axis=0), 0.0, atol=1e-12)  # the base shift is the mean
-    np.testing.assert_allclose(moved, 0.0, atol=1.2e-5)  # the legs' own difference, 21 um between them
-    np.testing.assert_allclose(d1.xmat[feet], d0.xmat[feet], atol=1e-12)
-    soles = [g for g in range(m.ngeom) if m.geom_bodyid[g] in feet and m.geom_contype[g]]
-    floor = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
-    assert len(soles) == 2 and len(floor) == 1
-    gap = [[mujoco.mj_geomDistance(m, d, g, floor[0], 0.1, None) for g in soles] for d in (d0, d1)]
-    np.testing.assert_allclose(gap[0], 0.0, atol=1e-12)  # the home posture stands on the floor
-    np.testing.assert_allclose(gap[1], 0.0, atol=1.2e-5)  # and so does the crouched one
-    np.testing.assert_array_equal(bent_knee_posture(m, q0, 0.0), q0)
+    for bend in (0.4, -0.4):
+        q = bent_knee_posture(robot, q0, bend)
+        expected = q0.copy()
+        for side in "lr":
+            for joint, factor in (("hip_pitch", 0.5), ("knee", -1.0), ("ankle_pitch", -0.5)):
+                expected[adr[f"{side}_{joint}"]] += factor * bend
+        np.testing.assert_allclose(q[7:], expected[7:], atol=1e-15)
+        np.testing.assert_array_equal(q[3:7], q0[3:7])
+        assert (q[2] - q0[2]) * np.sign(bend) < -5e-3  # the base comes down as the legs crouch, up as they stretch
+        d0, d1 = mujoco.MjData(m), mujoco.MjData(m)
+        d0.qpos[:], d1.qpos[:] = q0, q
+        for d in (d0, d1):
+            mujoco.mj_forward(m, d)
+        feet = [m.body(f).id for f in ("l_foot", "r_foot")]
+        moved = d1.xpos[feet] - d0.xpos[feet]
+        np.testing.assert_allclose(moved.mean(axis=0), 0.0, atol=1e-12)  # the base shift is the mean
+        np.testing.assert_allclose(moved, 0.0, atol=1.2e-5)  # the legs' own difference, 21 um between them
+        np.testing.assert_allclose(d1.xmat[feet], d0.xmat[feet], atol=1e-12)
+        soles = [g for g in range(m.ngeom) if m.geom_bodyid[g] in feet and m.geom_contype[g]]
+        floor = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
+        assert len(soles) == 2 and len(floor) == 1
+        gap = [[mujoco.mj_geomDistance(m, d, g, floor[0], 0.1, None) for g in soles] for d in (d0, d1)]
+        np.testing.assert_allclose(gap[0], [0.0, 2.1e-5], atol=1e-7)  # the home posture stands on the floor
+        np.testing.assert_allclose(gap[1], gap[0], atol=1.2e-5)  # and so does the crouched one
+    np.testing.assert_array_equal(q[[adr["l_knee"], adr["r_knee"]]], 0.0)  # -0.4: the straight legs
+    np.testing.assert_array_equal(bent_knee_posture(robot, q0, 0.0), q0)
     with pytest.raises(ModelError, match="l_ankle_pitch"):
-        bent_knee_posture(m, q0, 1.4)  # the ankle's range ends at -0.61 rad
-    with pytest.raises(ModelError, match=">= 0"):
-        bent_knee_posture(m, q0, -0.1)
+        bent_knee_posture(robot, q0, 1.0)  # the ankle's range ends at -0.61 rad
+    with pytest.raises(ModelError, match="finite"):
+        bent_knee_posture(robot, q0, float("nan"))
+    import dataclasses
+
+    bare = dataclasses.replace(robot, info=dataclasses.replace(robot.info, crouch=()))
+    with pytest.raises(ModelError, match=r"no \[crouch\]"):
+        bent_knee_posture(bare, q0, 0.1)
 
 
 def test_qp_joint_limit_bounds_come_from_the_model_ranges_shrunk_by_the_margin(robot):

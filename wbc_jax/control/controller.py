@@ -119,14 +119,20 @@ jax.tree_util.register_dataclass(ControllerParams, data_fields=[f.name for f in 
                                  meta_fields=[])
 
 
+POSTURE_KP = 30.0  # 1/s^2: the posture task's stiffness for a robot whose description gives none
+
+
 def default_params(robot, q_des, dtype=jnp.float64, com_omega=8.0, **overrides) -> ControllerParams:
     """Gains: eq. 13's K_p^com is a stiffness (N/m) on the CoM error, set to ``m omega^2``
     (``com_omega`` rad/s), and K_d^h a rate (1/s) on the momentum error, ``2 omega`` (critically
-    damped) for the linear part and 10 1/s for the angular part; posture 30 1/s^2, 11 1/s."""
+    damped) for the linear part and 10 1/s for the angular part; the posture task's stiffness
+    ``posture_kp`` is the robot description's (``[controller] posture_kp``), else
+    :data:`POSTURE_KP` (1/s^2), with the critical damping ``2 sqrt(posture_kp)`` (1/s)."""
     n = robot.n_joints
     c = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     mass = float(np.asarray(total_mass(robot)))
-    p = dict(posture_kp=c(np.full(n, 30.0)), posture_kd=c(np.full(n, 2 * np.sqrt(30.0))), q_des=c(q_des),
+    kp = float(robot.controller_defaults.get("posture_kp", POSTURE_KP))
+    p = dict(posture_kp=c(np.full(n, kp)), posture_kd=c(np.full(n, 2 * np.sqrt(kp))), q_des=c(q_des),
              momentum=MOM.MomentumGains.create(kp_com=mass * com_omega ** 2,
                                                kd_momentum=np.array([2 * com_omega] * 3 + [10.0] * 3), dtype=dtype),
              com_amplitude=c(0.02), com_frequency=c(0.15), com_axis=c([0.0, 1.0, 0.0]),

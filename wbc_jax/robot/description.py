@@ -9,7 +9,12 @@ adds, as data:
 * **collision capsules** fitted to link meshes, and **skin** touch volumes around them;
 * **F/T sensors** the URDF lacks as ``<sensor type="force_torque">`` elements;
 * **torque limits** where the URDF's effort is a placeholder, with their source;
-* the **home posture** and the **joint groups** (``locked_joints`` accepts group names);
+* the **home posture** (inside the joints' ranges), the **crouch** (``[crouch]``: how much each
+  leg joint moves per radian of a crouch from the home posture, the knee by -1 or 1 and the
+  hip and ankle pitch so that the feet keep their orientation) and the **joint groups**
+  (``locked_joints`` accepts group names);
+* the **controller's defaults** for this robot (``[controller]``: ``posture_kp``, the posture
+  task's stiffness in s^-2, instead of the library's 30);
 * the **coupled transmissions** (``[[couplings]]``: joints driven through a differential, their
   motors and the mechanism's parameters) and the **nominal motor table** (``[[motors]]``);
 * the **table scene**: which capsules rest on the table and which frame points forward.
@@ -33,6 +38,8 @@ import importlib.metadata
 import os
 import re
 from pathlib import Path
+
+import numpy as np
 
 from wbc_jax.errors import ModelError, UnknownNameError
 
@@ -122,6 +129,8 @@ class RobotDescription:
     table: TableScene | None = None
     couplings: tuple = ()  # ((name, mechanism, joints, motors, {parameter: value}), ...)
     motors: tuple = ()  # nominal motor table: ((pattern, stall N m, viscous N m s/rad, Coulomb N m), ...)
+    controller: dict = dataclasses.field(default_factory=dict)  # {gain: value} defaults of the controller
+    crouch: dict = dataclasses.field(default_factory=dict)  # {joint: rad per rad of crouch}
 
     # -- queries -----------------------------------------------------------------------
     def serves(self, name: str) -> bool:
@@ -204,7 +213,8 @@ def _callable(spec: str, desc: RobotDescription):
 
 # -- reading ----------------------------------------------------------------------------
 _TOP_KEYS = {"format", "name", "doc", "source", "match", "contacts", "capsules", "ft_sensors", "torque_limits",
-             "home", "groups", "scenes", "couplings", "motors"}
+             "home", "groups", "scenes", "couplings", "motors", "controller", "crouch"}
+CONTROLLER_KEYS = {"posture_kp"}  # [controller]: the whole-body controller's defaults for this robot
 
 
 def _check_keys(table: dict, allowed: set, where: str):
@@ -331,6 +341,12 @@ def read_description(path: str | os.PathLike) -> RobotDescription:
         if not row[1] > 0 or row[2] < 0 or row[3] < 0:
             raise ModelError(f"{mw}: stall must be positive, viscous and coulomb non-negative, got {row[1:]}")
         motors.append(row)
+    controller = data.get("controller", {})
+    _check_keys(controller, CONTROLLER_KEYS, f"{w} [controller]")
+    controller = _number_table(controller, f"{w} [controller]")
+    for k, v in controller.items():
+        if not (np.isfinite(v) and v > 0):
+            raise ModelError(f"{w} [controller].{k}: {v}; a gain must be finite and positive")
     urdf = src.get("urdf")
     if isinstance(urdf, dict):
         _check_keys(urdf, {"call", "args", "distribution", "path"}, f"{w} [source] urdf")
@@ -342,7 +358,8 @@ def read_description(path: str | os.PathLike) -> RobotDescription:
         skin_margin=None if caps.get("skin_margin") is None else float(caps["skin_margin"]), ft_sensors=tuple(fts),
         torque_limits=_number_table(data.get("torque_limits", {}), f"{w} [torque_limits]"),
         home=_number_table(data.get("home", {}), f"{w} [home]"), groups=groups, table=table,
-        couplings=tuple(couplings), motors=tuple(motors))
+        couplings=tuple(couplings), motors=tuple(motors), controller=controller,
+        crouch=_number_table(data.get("crouch", {}), f"{w} [crouch]"))
 
 
 def check_against_urdf(desc: RobotDescription, urdf) -> None:
@@ -364,10 +381,14 @@ def check_against_urdf(desc: RobotDescription, urdf) -> None:
         if urdf.joints[s.joint].type != "fixed":
             raise ModelError(f"{where}: F/T sensor {s.name!r} is on joint {s.joint!r}, which is "
                              f"{urdf.joints[s.joint].type}; a sensor measures across a fixed joint")
-    for table, what in ((desc.torque_limits, "torque limit"), (desc.home, "home posture")):
+    for table, what in ((desc.torque_limits, "torque limit"), (desc.home, "home posture"), (desc.crouch, "crouch")):
         for j in table:
             if j not in urdf.joints:
                 raise UnknownNameError(f"{where}: {what} joint", j, urdf.joints)
+    for j, v in desc.home.items():
+        lo, hi = urdf.joints[j].lower, urdf.joints[j].upper
+        if lo is not None and hi is not None and lo < hi and not lo <= v <= hi:
+            raise ModelError(f"{where}: home posture {j} = {v} rad is outside the joint's range [{lo}, {hi}]")
     for g, joints in desc.groups.items():
         for j in joints:
             if j not in urdf.joints:

@@ -125,7 +125,8 @@ def _write_description_fields(root: ET.Element, desc: RobotDescription, locked: 
     """Custom text fields that carry the description into the MJCF, so that a generated file
     is self-contained: ``contact:<name>`` (kind, frame, geoms, joints of each contact),
     ``group:<name>`` (joint groups; locked joints left out), ``coupling:<name>`` (coupled
-    transmissions) and ``motor:<k>`` (the nominal motor table, in order). Read back by
+    transmissions), ``motor:<k>`` (the nominal motor table, in order), ``controller:defaults``
+    (the controller's gains of the description) and ``crouch:legs`` (the crouch factors). Read back by
     :func:`wbc_jax.robot.loading.robot_from_mujoco`."""
     custom = root.find("custom")
     if custom is None:
@@ -144,6 +145,12 @@ def _write_description_fields(root: ET.Element, desc: RobotDescription, locked: 
     for k, (pattern, stall, viscous, coulomb) in enumerate(desc.motors):
         ET.SubElement(custom, "text", name=f"motor:{k}",
                       data=f"pattern={pattern} stall={stall!r} viscous={viscous!r} coulomb={coulomb!r}")
+    if desc.controller:
+        ET.SubElement(custom, "text", name="controller:defaults",
+                      data=" ".join(f"{k}={v!r}" for k, v in sorted(desc.controller.items())))
+    crouch = {j: v for j, v in desc.crouch.items() if j not in locked}
+    if crouch:
+        ET.SubElement(custom, "text", name="crouch:legs", data=" ".join(f"{j}={v!r}" for j, v in crouch.items()))
 
 
 def _with_description_sensors(urdf: UrdfRobot, desc: RobotDescription) -> UrdfRobot:

@@ -11,9 +11,11 @@ import numpy as np
 from mujoco import mjx
 
 from wbc_jax.errors import ModelError
-from wbc_jax.robot.generate import DEFAULT_ROBOT, generate
+from wbc_jax.robot.description import description_for_urdf
+from wbc_jax.robot.generate import DEFAULT_ROBOT, generate, resolve
 from wbc_jax.robot.parameter_file import load_inertial_parameters
 from wbc_jax.robot.robot import ContactInfo, FTSensor, Robot, RobotInfo, inertial_parameters_from_mujoco
+from wbc_jax.robot.urdf import parse_urdf
 
 
 def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base: bool = True,
@@ -58,6 +60,22 @@ def load_robot(name_or_path: str | os.PathLike = DEFAULT_ROBOT, *, floating_base
     return robot.with_inertial_parameters(jnp.asarray(pi, dtype=robot.inertial_params.dtype))
 
 
+def controller_defaults(name_or_path: str | os.PathLike = DEFAULT_ROBOT) -> dict:
+    """``{gain: value}``: the controller defaults of a robot's description (its ``[controller]``
+    table, :attr:`Robot.controller_defaults`) without building the robot: read from the
+    description of a robot name or URDF, or from a generated MJCF's ``controller:defaults``
+    field. Empty for a robot without them."""
+    path, desc = resolve(name_or_path)
+    if path.suffix.lower() == ".urdf":
+        desc = desc or description_for_urdf(parse_urdf(path))
+        return dict(desc.controller) if desc else {}
+    try:
+        m = mujoco.MjModel.from_xml_path(str(path))
+    except ValueError as e:
+        raise ModelError(f"{path}: MuJoCo cannot load it: {e}") from None
+    return dict(_description(m)["controller"])
+
+
 def _text_fields(m: mujoco.MjModel):
     """``[(name, {key: value})]`` of the model's custom text fields (``key=value`` words)."""
     out = []
@@ -79,6 +97,7 @@ def description_fields(m: mujoco.MjModel) -> tuple[tuple, tuple]:
 
 def _description(m: mujoco.MjModel) -> dict:
     contacts, groups, couplings, motors = [], [], [], []
+    controller, crouch = (), ()
     for tname, fields in _text_fields(m):
         listed = lambda k: tuple(x for x in fields.get(k, "").split(",") if x)  # noqa: E731
         if tname.startswith("contact:"):
@@ -89,11 +108,15 @@ def _description(m: mujoco.MjModel) -> dict:
             params = {k: float(v) for k, v in fields.items() if k not in ("mechanism", "joints", "motors")}
             couplings.append((tname[9:], fields["mechanism"], listed("joints"), listed("motors"),
                               tuple(sorted(params.items()))))
+        elif tname == "controller:defaults":
+            controller = tuple(sorted((k, float(v)) for k, v in fields.items()))
+        elif tname == "crouch:legs":
+            crouch = tuple((k, float(v)) for k, v in fields.items())
         elif tname.startswith("motor:"):
             motors.append((int(tname[6:]), (fields["pattern"], float(fields["stall"]), float(fields["viscous"]),
                                             float(fields["coulomb"]))))
     return dict(contacts=tuple(contacts), groups=tuple(groups), couplings=tuple(couplings),
-                motors=tuple(row for _, row in sorted(motors)))
+                motors=tuple(row for _, row in sorted(motors)), controller=controller, crouch=crouch)
 
 
 def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") -> Robot:
@@ -171,7 +194,7 @@ def robot_from_mujoco(m: mujoco.MjModel, name: str = "robot", source: str = "") 
         frame_pos=np.asarray(fpos, dtype=float).reshape(-1, 3), frame_rot=np.asarray(frot, dtype=float).reshape(-1, 3, 3),
         ft_sensors=tuple(ft), dof_ancestors=anc, root_body=1, descendants=desc,
         contacts=described["contacts"], joint_groups=described["groups"], couplings=described["couplings"],
-        motor_table=described["motors"],
+        motor_table=described["motors"], controller_defaults=described["controller"], crouch=described["crouch"],
     )
     mx = mjx.put_model(m, impl="jax")
     return Robot.create(mx, jnp.asarray(inertial_parameters_from_mujoco(m)), info)

@@ -280,6 +280,8 @@ class RobotInfo:
     joint_groups: tuple = ()  # ((group name, joint names), ...) of the robot description
     couplings: tuple = ()  # ((name, mechanism, joints, motors, ((parameter, value), ...)), ...)
     motor_table: tuple = ()  # ((pattern, stall, viscous, coulomb), ...) nominal motor coefficients
+    controller_defaults: tuple = ()  # ((gain, value), ...): the description's [controller] table
+    crouch: tuple = ()  # ((joint, rad per rad of crouch), ...): the description's [crouch] table
 
     def contacts_of_kind(self, kind: str) -> tuple:
         """The :class:`ContactInfo` of ``kind`` (``"foot"`` or ``"hand"``), in description order."""
@@ -384,6 +386,18 @@ class Robot:
     def motor_table(self) -> tuple:
         """The nominal motor table of the robot's description (:func:`wbc_jax.actuation.nominal_coefficients`)."""
         return self.info.motor_table
+
+    @property
+    def controller_defaults(self) -> dict:
+        """``{gain: value}``: the whole-body controller's defaults of the robot's description
+        (its ``[controller]`` table; :func:`wbc_jax.control.controller.default_params`)."""
+        return dict(self.info.controller_defaults)
+
+    @property
+    def crouch(self) -> dict:
+        """``{joint: factor}``: how far each joint moves per radian of a crouch from the home
+        posture (the description's ``[crouch]`` table; empty without one)."""
+        return dict(self.info.crouch)
 
     def contact_joint_masks(self, kind: str) -> np.ndarray:
         """(n_contacts, n) bool: for each contact of ``kind`` (description order), the joints
