@@ -114,14 +114,16 @@ def test_posture_metrics_name_the_worst_joint_and_the_limits_reached(robot):
 def test_home_posture_bends_the_knees_and_stands_on_the_floor(robot):
     """The iCub's home keyframe is the description's [home]: knees at -0.4 rad, hip and ankle
     pitch at +0.2 and -0.2 (0.47 rad from the knee's stretched stop), the feet flat, one sole on
-    the floor and the other 21 um above it (the two legs of the model differ), and the controller's posture stiffness of its [controller] table."""
+    the floor and the other 21 um above it (the two legs of the model differ), and the
+    controller's posture stiffness of its [controller] table."""
     import mujoco
 
     m = robot.mj_model
     q0 = m.key_qpos[0]
     adr = {m.joint(j).name: m.jnt_qposadr[j] for j in range(m.njnt)}
     for side in "lr":
-        assert (q0[adr[f"{side}_hip_pitch"]], q0[adr[f"{side}_knee"]], q0[adr[f"{side}_ankle_pitch"]]) == (0.2, -0.4, -0.2)
+        legs = (q0[adr[f"{side}_hip_pitch"]], q0[adr[f"{side}_knee"]], q0[adr[f"{side}_ankle_pitch"]])
+        assert legs == (0.2, -0.4, -0.2)
         assert m.jnt_range[m.joint(f"{side}_knee").id, 1] - q0[adr[f"{side}_knee"]] > 0.45
     d = mujoco.MjData(m)
     d.qpos[:] = q0
@@ -221,3 +223,14 @@ def test_qp_joint_limit_bounds_come_from_the_model_ranges_shrunk_by_the_margin(r
     w0 = Controller.create(robot, LoopConfig(controller="qp")).init(params, obs).warm
     w1 = Controller.create(robot, LoopConfig(controller="qp", qp_joint_limits=T)).init(params, obs).warm
     assert w1.z.shape[0] == w0.z.shape[0] + 2 * n
+
+
+def test_plant_impl_is_an_enum_that_takes_its_values(icub):
+    from wbc_jax.sim import PLANT_IMPLS, PlantImpl, make_plant
+
+    for impl in ("jax", PlantImpl.JAX):
+        p = make_plant(icub.mj_model, impl)
+        assert p.impl is PlantImpl.JAX and p.impl == "jax" and f"{p.impl}" == "jax"
+    assert PLANT_IMPLS == ("jax", "warp") and PlantImpl("warp") is PlantImpl.WARP
+    with pytest.raises(ValueError, match="plant impl 3: one of jax, warp"):
+        make_plant(icub.mj_model, 3)

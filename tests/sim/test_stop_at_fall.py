@@ -1,7 +1,7 @@
 """``stop_at_fall``: a fallen rollout stops simulating (parked plant, frozen metrics).
 
 Two rollouts of the double-support experiment (float64, ideal actuation, 0.6 s): one pushed
-sideways by 16 N s at 0.02 s (it tips over), one not pushed (it stands). The in-loop metrics
+sideways by 32 N s at 0.02 s (it tips over), one not pushed (it stands). The in-loop metrics
 with ``stop_at_fall`` are checked against the reducer folded over the full logs of the same
 rollouts without it: the standing rollout's over every control period, the fallen one's up to
 and including the period of its fall. The MuJoCo C baseline stops at the fall too and counts
@@ -23,7 +23,9 @@ from experiments.sweep_loop import METRICS, PARAMETERS, rollout_inputs, rollout_
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
-PUSHES = (16.0, 0.0)  # N s sideways on the base at 0.02 s: the first rollout falls (near 0.45 s), the second stands
+# N s sideways on the base at 0.02 s: the first rollout falls (near 0.35 s), the second stands (the iCub's
+# bent-legged home posture and posture stiffness of 300 s^-2 stand 16 N s, and fall after 0.55 s at 20)
+PUSHES = (32.0, 0.0)
 DURATION = 0.6
 
 
@@ -108,7 +110,7 @@ def test_standing_rollout_is_unchanged_and_fallen_one_stops_at_its_fall(runs):
     met, logs, base = runs["metrics"], runs["logs"], runs["base"]
     n = logs["t"].shape[1]
     assert n == round(DURATION / base["cfg"].control_dt)
-    stand, fall = PUSHES.index(0.0), PUSHES.index(16.0)
+    stand, fall = PUSHES.index(0.0), PUSHES.index(32.0)
     # the standing rollout: the metrics of the whole run
     assert not met["fell"][stand]
     full = _fold(runs, stand, _row(logs, stand), n)
@@ -135,7 +137,7 @@ def test_standing_rollout_is_unchanged_and_fallen_one_stops_at_its_fall(runs):
 def test_summary_counts_the_simulated_seconds(runs):
     cols = dict(runs["metrics"], index=np.arange(2))
     sim = sweep.simulated_seconds(runs["d"], cols)
-    fall = PUSHES.index(16.0)
+    fall = PUSHES.index(32.0)
     np.testing.assert_allclose(sim, [runs["metrics"]["fall_time_s"][fall], DURATION] if fall == 0 else
                                [DURATION, runs["metrics"]["fall_time_s"][fall]])
     np.testing.assert_allclose(sweep.simulated_seconds(_design(False), cols), [DURATION, DURATION])
@@ -148,7 +150,7 @@ def test_mujoco_c_baseline_stops_at_the_fall(runs):
     out = run_baseline(d, runs["table"], 2, log=lambda *a: None)
     sims = [r["simulated_s"] for r in out["rollouts"]]
     fell = [r["fell"] for r in out["rollouts"]]
-    stand, fall = PUSHES.index(0.0), PUSHES.index(16.0)
+    stand, fall = PUSHES.index(0.0), PUSHES.index(32.0)
     assert fell[fall] and not fell[stand]
     assert sims[stand] == pytest.approx(DURATION)
     # MuJoCo C's plant tips over as MJX's does (the time of a tipping fall is sensitive to the

@@ -18,6 +18,17 @@ pytestmark = [pytest.mark.skipif(warp_unavailable() is not None, reason=str(warp
 N_STEPS = 40
 
 
+def _straight_legs(robot, m):
+    """The home keyframe with the legs straightened (``knee_bend`` -0.4 through the iCub's
+    ``[crouch]``), the knees on their stops, the soles where they stood: under small torques the
+    robot then stands still over the steps compared. (From the bent-legged home posture it folds
+    at the knees, a transient over which float32 Warp and float64 MuJoCo C separate by about
+    2e-4 rad in 40 steps.)"""
+    from experiments.double_support import bent_knee_posture
+
+    return np.asarray(bent_knee_posture(robot, m.key_qpos[0], -0.4), np.float64)
+
+
 @pytest.fixture(scope="module")
 def scene():
     import wbc_jax
@@ -66,7 +77,7 @@ def _c_wrenches(m, md, groups):
 
 def test_warp_steps_and_wrenches_match_mujoco_c(scene):
     robot, m = scene
-    q0 = m.key_qpos[0].copy()
+    q0 = _straight_legs(robot, m)
     rng = np.random.default_rng(3)
     ctrls = jnp.asarray(rng.normal(scale=2.0, size=(2, m.nu)), jnp.float32)  # one torque vector per world
     plant = make_plant(m, "warp", worlds=2)
@@ -165,7 +176,8 @@ def test_per_world_friction_and_push_match_mujoco_c(scene):
     plant = make_plant(m, "warp", worlds=2)
     base = int(m.jnt_bodyid[0])
     mus = jnp.asarray([1.0, 0.05], jnp.float32)
-    q = jnp.asarray(m.key_qpos[0], jnp.float32)
+    q0 = _straight_legs(robot, m)
+    q = jnp.asarray(q0, jnp.float32)
     d = jax.vmap(lambda _: plant_data(plant).replace(qpos=q))(jnp.arange(2))
 
     def one(dd, mu):
@@ -178,14 +190,14 @@ def test_per_world_friction_and_push_match_mujoco_c(scene):
     d = jax.jit(lambda d: jax.lax.scan(lambda dd, _: (jax.vmap(one)(dd, mus), None), d, None, length=n)[0])(d)
     sole = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "l_sole_contact")
     md0 = mujoco.MjData(m)
-    md0.qpos[:] = m.key_qpos[0]
+    md0.qpos[:] = q0
     mujoco.mj_kinematics(m, md0)
     slide = np.abs(np.asarray(d.site_xpos[:, sole, 1]) - md0.site_xpos[sole, 1])
     for w, mu in enumerate([1.0, 0.05]):
         mc = copy.deepcopy(m)
         mc.geom_friction[:, 0] = mu
         md = mujoco.MjData(mc)
-        md.qpos[:] = m.key_qpos[0]
+        md.qpos[:] = q0
         md.xfrc_applied[base, 1] = 150.0
         for _ in range(n):
             mujoco.mj_step(mc, md)

@@ -10,8 +10,9 @@
   devices and hosts; import the module).
 """
 
-from wbc_jax.sim.plant import (PLANT_IMPLS, Plant, contact_wrenches, feet_only_contacts, make_plant,  # noqa: F401
-                               plant_data, plant_for_worlds, plant_overflow, warp_unavailable)
+from wbc_jax.sim.plant import (PLANT_IMPLS, Plant, PlantImpl, contact_wrenches, feet_only_contacts,  # noqa: F401
+                               make_plant, plant_data, plant_for_worlds, plant_impl, plant_overflow,
+                               warp_unavailable)
 from wbc_jax.sim.loop import (FAST_COMPILE_OPTIONS, PARK_HEIGHT, LoopConfig, compile_and_run,  # noqa: F401
                                  rollout)
 from wbc_jax.sim.sensors import SKIN_THRESHOLD_N, sense, skin_flags  # noqa: F401

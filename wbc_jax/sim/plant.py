@@ -1,5 +1,5 @@
 """The simulated robot: an MJX model of a generated scene, stepped by MJX's JAX implementation
-or by MuJoCo Warp (:data:`PLANT_IMPLS`), and the ground truth read from it.
+or by MuJoCo Warp (:class:`PlantImpl`), and the ground truth read from it.
 
 The plant has its own (true) model, contacts and joint damping; it takes joint torques (or
 the voltages of :class:`wbc_jax.actuation.MotorActuation`) and is stepped at ``sim_dt`` by
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import enum
 
 import jax.numpy as jnp
 import mujoco
@@ -21,11 +22,30 @@ from wbc_jax.errors import ModelError
 from wbc_jax.robot.loading import description_fields
 
 
-#: MJX implementations of the plant (``mjx.put_model(..., impl=...)``): ``"jax"`` (MJX's JAX
-#: implementation, any backend, float32 or float64) and ``"warp"`` (MuJoCo Warp through MJX's FFI,
-#: float32; NVIDIA GPUs, or the CPU through Warp's own compiler; needs the ``warp-lang`` package,
-#: the ``warp`` extra).
-PLANT_IMPLS = ("jax", "warp")
+class PlantImpl(str, enum.Enum):
+    """The MJX implementation that steps a plant (``mjx.put_model(..., impl=...)``). A ``str``
+    enum: ``"jax"`` and ``"warp"`` are accepted wherever a member is."""
+
+    JAX = "jax"  # MJX's JAX implementation: any backend, float32 or float64
+    #: MuJoCo Warp through MJX's FFI: float32; NVIDIA GPUs, or the CPU through Warp's own
+    #: compiler; needs the warp-lang package (the ``warp`` extra)
+    WARP = "warp"
+
+    def __str__(self):
+        return self.value
+
+
+#: The values of :class:`PlantImpl` (``"jax"``, ``"warp"``), e.g. for command-line choices.
+PLANT_IMPLS = tuple(k.value for k in PlantImpl)
+
+
+def plant_impl(value) -> PlantImpl:
+    """``"jax"``/``"warp"`` or a :class:`PlantImpl` -> the member (``ValueError`` naming the
+    choices otherwise)."""
+    try:
+        return PlantImpl(value)
+    except ValueError:
+        raise ValueError(f"plant impl {value!r}: one of {', '.join(PLANT_IMPLS)}") from None
 
 
 def warp_unavailable() -> str | None:
@@ -41,7 +61,7 @@ def warp_unavailable() -> str | None:
 class Plant:
     """The simulated robot: an MJX model of a generated scene, and what its sensors are.
 
-    ``impl`` is the MJX implementation that steps it (:data:`PLANT_IMPLS`). A ``"warp"`` plant
+    ``impl`` is the MJX implementation that steps it (:class:`PlantImpl`). A ``"warp"`` plant
     keeps every world's contacts in one pool shared by the worlds of a ``vmap``: its data are
     sized for ``worlds`` rollouts per vmapped call (:func:`plant_for_worlds`), ``contacts`` and
     ``constraints`` per world (twice the JAX implementation's static counts). A rollout that
@@ -53,7 +73,7 @@ class Plant:
     foot_geoms: tuple  # geom ids of the two sole boxes (left, right foot contact)
     arm_geoms: tuple  # per hand contact (left, right): the geom ids of its geoms (-1: absent)
     sole_sites: tuple  # site ids of the two foot contacts
-    impl: str = "jax"
+    impl: PlantImpl = PlantImpl.JAX
     worlds: int = 1  # warp: rollouts per vmapped plant call the data are sized for
     contacts: int = 0  # warp: contacts per world
     constraints: int = 0  # warp: constraint rows per world
@@ -85,15 +105,14 @@ def _static_sizes(mj_model):
     return int(d._impl.contact.dist.shape[0]), int(d._impl.efc_J.shape[0])
 
 
-def make_plant(mj_model, impl: str = "jax", worlds: int = 1) -> Plant:
+def make_plant(mj_model, impl: PlantImpl | str = PlantImpl.JAX, worlds: int = 1) -> Plant:
     """The plant of a generated scene's ``mujoco.MjModel``, stepped by MJX's ``impl``
-    (:data:`PLANT_IMPLS`; ``"warp"`` sized for ``worlds`` rollouts per vmapped call).
+    (:class:`PlantImpl` or its value; ``WARP`` sized for ``worlds`` rollouts per vmapped call).
     ``ValueError`` for another ``impl``; ``RuntimeError`` saying what to install when
-    ``"warp"`` is asked for without ``warp-lang``."""
-    if impl not in PLANT_IMPLS:
-        raise ValueError(f"plant impl {impl!r}: one of {', '.join(PLANT_IMPLS)}")
+    ``WARP`` is asked for without ``warp-lang``."""
+    impl = plant_impl(impl)
     feet, arms, sites = _contact_ids(mj_model)
-    if impl == "jax":
+    if impl is PlantImpl.JAX:
         return Plant(mjx.put_model(mj_model, impl="jax"), mj_model, feet, arms, sites)
     why = warp_unavailable()
     if why:
@@ -105,7 +124,7 @@ def make_plant(mj_model, impl: str = "jax", worlds: int = 1) -> Plant:
     ncon, nefc = _static_sizes(mj_model)
     # MuJoCo Warp's collision functions can write more candidate contacts than MuJoCo's (a box
     # on a plane: seen 8 where MJX's JAX implementation has 4), so twice the static counts
-    plant = Plant(mjx.put_model(mj_model, impl="warp"), mj_model, feet, arms, sites, impl="warp",
+    plant = Plant(mjx.put_model(mj_model, impl="warp"), mj_model, feet, arms, sites, impl=PlantImpl.WARP,
                   contacts=max(2 * ncon, 1), constraints=max(2 * nefc, 1))
     return plant_for_worlds(plant, worlds)
 
