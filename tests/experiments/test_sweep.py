@@ -36,10 +36,11 @@ SIZE, CHUNK = 16, 8  # two chunks, each 2 rollouts on each of the 4 devices
 
 def _design():
     """The reference design: from the straight-legged posture at the posture stiffness of 30 s^-2
-    (``default_straight_knees.json``), the knees on their stops, so that the first periods are
-    quasi-static and the Warp plant's float32 logs follow the float64 reference to the tolerances
-    of ``test_warp_plant_logs_match_the_reference_before_the_push`` (from the bent-legged home
-    posture the robot sinks 2 mm in those periods and the two plants differ by 3e-4 m)."""
+    (``default_straight_knees.json``), which starts both soles 10.5 um above the floor. (The
+    bent-legged home posture has its lower sole at exactly zero distance from the floor, where
+    the rounding of float32 decides whether its contacts are active in the first step, so that
+    the Warp plant's float32 logs leave the float64 reference by 3e-4 m within the periods
+    ``test_warp_plant_logs_match_the_reference_before_the_push`` compares.)"""
     d = dict(sweep.DEFAULT_DESIGN, dtype="float64", duration=0.15, settle=0.05, knee_bend=-0.4)
     d["fixed"] = dict(d["fixed"], push_impulse=4.0, push_time=0.06, push_direction=45.0, friction=0.8, ft_bias=1.0,
                       posture_kp=30.0)

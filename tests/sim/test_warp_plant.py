@@ -18,12 +18,21 @@ pytestmark = [pytest.mark.skipif(warp_unavailable() is not None, reason=str(warp
 N_STEPS = 40
 
 
+def _home_clear_of_the_floor(m):
+    """The home keyframe raised by 10 um. The generator puts its lower sole at exactly zero
+    distance from the floor, where the rounding of float32 decides whether that sole's contacts
+    are active in the first step: from there float32 stepping (Warp and MJX's JAX implementation
+    alike) and MuJoCo C's float64 separate by 2e-4 rad within 40 steps, 10 um above by 2e-7."""
+    q = np.array(m.key_qpos[0], np.float64)
+    q[2] += 1e-5
+    return q
+
+
 def _straight_legs(robot, m):
     """The home keyframe with the legs straightened (``knee_bend`` -0.4 through the iCub's
-    ``[crouch]``), the knees on their stops, the soles where they stood: under small torques the
-    robot then stands still over the steps compared. (From the bent-legged home posture it folds
-    at the knees, a transient over which float32 Warp and float64 MuJoCo C separate by about
-    2e-4 rad in 40 steps.)"""
+    ``[crouch]``): the knees rest on their stops and the soles stand 10.5 um above the floor.
+    Without torques the bent legs fold at the knees; over 0.12 s the slippery robot then sits
+    down, a fall over which float32 and float64 part by 1e-3 rad."""
     from experiments.double_support import bent_knee_posture
 
     return np.asarray(bent_knee_posture(robot, m.key_qpos[0], -0.4), np.float64)
@@ -77,7 +86,7 @@ def _c_wrenches(m, md, groups):
 
 def test_warp_steps_and_wrenches_match_mujoco_c(scene):
     robot, m = scene
-    q0 = _straight_legs(robot, m)
+    q0 = _home_clear_of_the_floor(m)
     rng = np.random.default_rng(3)
     ctrls = jnp.asarray(rng.normal(scale=2.0, size=(2, m.nu)), jnp.float32)  # one torque vector per world
     plant = make_plant(m, "warp", worlds=2)
