@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -180,7 +181,7 @@ def bent_knee_posture(robot, qpos, bend):
 
 def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_error=0.0, ft_noise=0.0,
           ft_noise_torque=None, dtype=jnp.float64, controller="analytic", friction=None, knee_bend=0.0,
-          com_amplitude=COM_AMPLITUDE_M):
+          com_amplitude=COM_AMPLITUDE_M, posture_kp=None):
     """Everything a double-support rollout needs: ``dict(robot, plant, params, cfg, qpos0,
     centres, polygons)``; ``robot`` is the controller's model (masses scaled by
     ``1 + mass_error``), the plant keeps the true one. F/T noise std: ``ft_noise`` (N) on the
@@ -189,7 +190,9 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     the QP controller's cone coefficient (``None``: the model's, 1.0). ``knee_bend``: start and
     hold the posture of :func:`bent_knee_posture`, crouched from the home posture (0: the home posture).
     ``com_amplitude``: of the CoM sinusoid (m; the paper's 0.02 m for the iCub,
-    :func:`scaled_com_amplitude` for another robot)."""
+    :func:`scaled_com_amplitude` for another robot). ``posture_kp``: the posture task's
+    stiffness (1/s^2; ``None``: the robot description's, see
+    :func:`wbc_jax.control.controller.default_params`)."""
     import wbc_jax
     from wbc_jax.sim import LoopConfig, make_plant
     from wbc_jax.control.controller import default_params
@@ -208,7 +211,7 @@ def setup(robot_name="iCubGazeboV2_5", *, duration=1.0 + 3 / 0.15 + 0.5, mass_er
     ftt = ft_noise if ft_noise_torque is None else ft_noise_torque
     params = default_params(robot, q_des, dtype=dtype, ft_noise=jnp.asarray([ft_noise] * 3 + [ftt] * 3, dtype),
                             friction=jnp.asarray(1.0 if friction is None else friction, dtype),
-                            com_amplitude=jnp.asarray(com_amplitude, dtype))
+                            com_amplitude=jnp.asarray(com_amplitude, dtype), posture_kp=posture_kp)
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres, polygons=polys)
 
 
@@ -222,6 +225,7 @@ def check_arguments(args):
     metrics (the command line reports it as a usage error)."""
     check_duration(args.duration)
     qp_weights_from_args(args)
+    check_posture_kp(args)
     a = getattr(args, "com_amplitude", None)
     if a is not None and a != "scaled":
         try:
@@ -509,7 +513,7 @@ def run(args):
     dtype = jnp.float32 if args.float32 else jnp.float64
     e = setup(args.robot, duration=args.duration, mass_error=args.mass_error, ft_noise=args.ft_noise,
               ft_noise_torque=args.ft_noise_torque, dtype=dtype, controller=args.controller, friction=args.friction,
-              knee_bend=args.knee_bend, com_amplitude=_com_amplitude(args))
+              knee_bend=args.knee_bend, com_amplitude=_com_amplitude(args), posture_kp=args.posture_kp)
     e, qp_weights = apply_qp_weights(e, args)
     robot, plant, params, cfg, qpos0, centres, polys = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0",
                                                                         "centres", "polygons"))
@@ -612,6 +616,20 @@ def plot_feet_cop(ax, cop, polys, title):
     ax.legend(fontsize=7)
 
 
+def add_posture_argument(ap):
+    """``--posture-kp`` (shared with :mod:`experiments.four_contacts`)."""
+    ap.add_argument("--posture-kp", type=float, default=None, metavar="KP",
+                    help="the posture task's stiffness on every joint (1/s^2); default: the robot description's "
+                         "[controller] posture_kp (the iCub's 300), else 30")
+
+
+def check_posture_kp(args):
+    """``ValueError`` naming ``--posture-kp`` unless it is absent or a finite number > 0."""
+    kp = getattr(args, "posture_kp", None)
+    if kp is not None and not (math.isfinite(kp) and kp > 0):
+        raise ValueError(f"--posture-kp must be a finite stiffness > 0 (1/s^2), got {kp:g}")
+
+
 def add_actuation_arguments(ap):
     """The ``--actuation`` options (shared with :mod:`experiments.four_contacts`)."""
     ap.add_argument("--actuation", choices=("ideal", "motor"), default="ideal",
@@ -663,6 +681,7 @@ def add_arguments(ap):
     ap.add_argument("--com-amplitude", default=None,
                     help="CoM sinusoid amplitude: m, or 'scaled' (the paper's 0.02 m times the robot's home CoM "
                          "height over the iCub's); default 0.02")
+    add_posture_argument(ap)
     add_actuation_arguments(ap)
     add_render_arguments(ap)
 

@@ -48,10 +48,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.double_support import (add_actuation_arguments, add_render_arguments, apply_qp_weights,
-                                        contact_quality, parse_args_checked, plot_feet_cop, posture_metrics,
-                                        qp_weights_from_args, run_metrics, save_and_render, set_friction, sole_polygons,
-                                        torque_metrics)
+from experiments.double_support import (add_actuation_arguments, add_posture_argument, add_render_arguments,
+                                        apply_qp_weights, check_posture_kp, contact_quality, parse_args_checked,
+                                        plot_feet_cop, posture_metrics, qp_weights_from_args, run_metrics,
+                                        save_and_render, set_friction, sole_polygons, torque_metrics)
 from wbc_jax._jsonfile import write_report
 
 ELBOW_DELTA = -0.28  # posture target of both elbows (rad, from home): 0.03 rad past the table surface
@@ -80,12 +80,12 @@ def arm_points(robot, qpos):
 
 def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_error=0.0, ft_noise=0.0,
           start_elbow_delta=0.0, posture_ramp=POSTURE_RAMP, dtype=jnp.float64, ft_noise_torque=None,
-          controller="analytic", friction=None):
+          controller="analytic", friction=None, posture_kp=None):
     """Everything a four-contact rollout needs: ``dict(robot, plant, params, cfg, qpos0,
     centres, arm_points, polygons)``; ``robot`` is the controller's model (masses scaled by
     ``1 + mass_error``), the plant keeps the true one. ``start_elbow_delta`` starts the robot
     with its elbows already lowered by that much (the tests use it to shorten the approach).
-    ``controller``, ``friction``: as in :func:`experiments.double_support.setup`."""
+    ``controller``, ``friction``, ``posture_kp``: as in :func:`experiments.double_support.setup`."""
     import wbc_jax
     from wbc_jax.sim import LoopConfig, make_plant
     from wbc_jax.control.controller import default_params
@@ -112,7 +112,7 @@ def setup(robot_name="iCubGazeboV2_5", *, arm_force=2.0, duration=8.0, mass_erro
                             ft_noise=jnp.asarray([ft_noise] * 3 + [ft_noise if ft_noise_torque is None
                                                                    else ft_noise_torque] * 3, dtype),
                             posture_ramp=jnp.asarray(posture_ramp, dtype),
-                            friction=jnp.asarray(1.0 if friction is None else friction, dtype))
+                            friction=jnp.asarray(1.0 if friction is None else friction, dtype), posture_kp=posture_kp)
     return dict(robot=robot, plant=plant, params=params, cfg=cfg, qpos0=qpos0, centres=centres,
                 arm_points=arm_points(robot, q_target), polygons=polys)
 
@@ -166,7 +166,8 @@ def run(args):
 
     e = setup(args.robot, arm_force=args.arm_force, duration=args.duration, mass_error=args.mass_error,
               ft_noise=args.ft_noise, ft_noise_torque=args.ft_noise_torque, controller=args.controller,
-              friction=args.friction, start_elbow_delta=args.start_elbow_delta, posture_ramp=tuple(args.posture_ramp))
+              friction=args.friction, start_elbow_delta=args.start_elbow_delta, posture_ramp=tuple(args.posture_ramp),
+              posture_kp=args.posture_kp)
     e, qp_weights = apply_qp_weights(e, args)
     cfg, polys = e["cfg"], e["polygons"]
     out = Path(args.out)
@@ -260,6 +261,7 @@ def add_arguments(ap):
     ap.add_argument("--posture-ramp", type=float, nargs=2, metavar=("START", "LENGTH"), default=POSTURE_RAMP,
                     help="the posture reference ramps to the target from START over LENGTH seconds "
                          f"(default {POSTURE_RAMP[0]:g} {POSTURE_RAMP[1]:g})")
+    add_posture_argument(ap)
     add_actuation_arguments(ap)
     add_render_arguments(ap)
 
@@ -272,6 +274,7 @@ def check_arguments(args):
         raise ValueError(f"--posture-ramp START LENGTH needs START >= 0 and LENGTH > 0, got {[start, length]}")
     if not (math.isfinite(args.start_elbow_delta) and abs(args.start_elbow_delta) < 1.0):
         raise ValueError(f"--start-elbow-delta must be a finite angle below 1 rad in size, got {args.start_elbow_delta}")
+    check_posture_kp(args)
     qp_weights_from_args(args)
 
 

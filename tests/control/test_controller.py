@@ -151,3 +151,19 @@ def test_quantities_and_qp_problem_name_what_is_wrong(setup):
         q.frame("r_sole_contact")
     with pytest.raises(ShapeError, match="QPContacts"):
         qp_tsid.build_qp_tsid(q.M, q.h, dict(Jc=q.J), None, None)
+
+
+def test_posture_stiffness_is_the_description_s_unless_given(icub):
+    """The iCub's description sets posture_kp 300 1/s^2; an explicit value replaces it, with the
+    critical damping 2 sqrt(kp); a value that is not a finite number > 0 is refused by name."""
+    q = jnp.asarray(icub.mj_model.key_qpos[0][7:])
+    assert icub.controller_defaults["posture_kp"] == 300.0
+    p = default_params(icub, q)
+    np.testing.assert_array_equal(p.posture_kp, 300.0)
+    np.testing.assert_allclose(p.posture_kd, 2 * np.sqrt(300.0), rtol=1e-15)
+    p = default_params(icub, q, posture_kp=30.0)
+    np.testing.assert_array_equal(p.posture_kp, 30.0)
+    np.testing.assert_allclose(p.posture_kd, 2 * np.sqrt(30.0), rtol=1e-15)
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="posture_kp must be a finite stiffness > 0"):
+            default_params(icub, q, posture_kp=bad)

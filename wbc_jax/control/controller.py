@@ -122,16 +122,22 @@ jax.tree_util.register_dataclass(ControllerParams, data_fields=[f.name for f in 
 POSTURE_KP = 30.0  # 1/s^2: the posture task's stiffness for a robot whose description gives none
 
 
-def default_params(robot, q_des, dtype=jnp.float64, com_omega=8.0, **overrides) -> ControllerParams:
+def default_params(robot, q_des, dtype=jnp.float64, com_omega=8.0, posture_kp=None, **overrides) -> ControllerParams:
     """Gains: eq. 13's K_p^com is a stiffness (N/m) on the CoM error, set to ``m omega^2``
     (``com_omega`` rad/s), and K_d^h a rate (1/s) on the momentum error, ``2 omega`` (critically
     damped) for the linear part and 10 1/s for the angular part; the posture task's stiffness
-    ``posture_kp`` is the robot description's (``[controller] posture_kp``), else
-    :data:`POSTURE_KP` (1/s^2), with the critical damping ``2 sqrt(posture_kp)`` (1/s)."""
+    ``posture_kp`` (1/s^2, every joint; ``None``: the robot description's ``[controller]
+    posture_kp``, else :data:`POSTURE_KP`), with the critical damping ``2 sqrt(posture_kp)``
+    (1/s). ``ValueError`` for a ``posture_kp`` that is not a finite number > 0."""
     n = robot.n_joints
     c = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     mass = float(np.asarray(total_mass(robot)))
-    kp = float(robot.controller_defaults.get("posture_kp", POSTURE_KP))
+    if posture_kp is None:
+        kp = float(robot.controller_defaults.get("posture_kp", POSTURE_KP))
+    else:
+        kp = float(posture_kp)
+        if not (np.isfinite(kp) and kp > 0):
+            raise ValueError(f"posture_kp must be a finite stiffness > 0 (1/s^2), got {posture_kp!r}")
     p = dict(posture_kp=c(np.full(n, kp)), posture_kd=c(np.full(n, 2 * np.sqrt(kp))), q_des=c(q_des),
              momentum=MOM.MomentumGains.create(kp_com=mass * com_omega ** 2,
                                                kd_momentum=np.array([2 * com_omega] * 3 + [10.0] * 3), dtype=dtype),
