@@ -235,15 +235,23 @@ def check_arguments(args):
         if not ok:
             raise ValueError(f"--com-amplitude {a!r}: a finite amplitude >= 0 (m) or 'scaled'")
     bend = getattr(args, "knee_bend", 0.0)
-    if bend:
-        import wbc_jax
-        from wbc_jax.errors import ModelError
+    from wbc_jax.errors import ModelError
 
-        try:
-            r = wbc_jax.load_robot(args.robot, scene="flat")
-            bent_knee_posture(r, r.mj_model.key_qpos[0], bend)
-        except ModelError as e:
-            raise ValueError(f"--knee-bend {bend}: {e}") from None
+    try:
+        check_knee_bend_fits(args.robot, bend)
+    except ModelError as e:
+        raise ValueError(f"--knee-bend {bend}: {e}") from None
+
+
+def check_knee_bend_fits(robot_name, bend):
+    """``ModelError`` naming the culprit when :func:`bent_knee_posture` cannot crouch the home
+    posture of robot ``robot_name`` by ``bend`` rad (nothing to check for 0)."""
+    if bend == 0:
+        return
+    import wbc_jax
+
+    r = wbc_jax.load_robot(robot_name, scene="flat")
+    bent_knee_posture(r, r.mj_model.key_qpos[0], bend)
 
 
 def qp_weights_from_args(args):

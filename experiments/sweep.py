@@ -280,13 +280,11 @@ _CACHE = {}
 def check_knee_bend(d):
     """``DesignError`` before anything is written when the design's ``knee_bend`` does not fit
     its robot (a leg joint pushed out of its range, no ``[crouch]`` in its description)."""
-    import wbc_jax
-    from experiments.double_support import bent_knee_posture
+    from experiments.double_support import check_knee_bend_fits
     from wbc_jax.errors import DesignError, ModelError
 
-    r = wbc_jax.load_robot(d["robot"], scene="flat")
     try:
-        bent_knee_posture(r, r.mj_model.key_qpos[0], d["knee_bend"])
+        check_knee_bend_fits(d["robot"], d.get("knee_bend", 0.0))
     except ModelError as e:
         raise DesignError(f"knee_bend {d['knee_bend']}: {e}") from None
 
@@ -344,8 +342,7 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     d = normalize_design(raw, size=size, duration=duration, robot=robot)
     table = expand_design(d)
     raw = dict(raw, size=d["size"], duration=d["duration"], robot=d["robot"])
-    if d.get("knee_bend"):
-        check_knee_bend(d)
+    check_knee_bend(d)
     if d.get("plant_impl", "jax") == "warp":
         from wbc_jax.sim import warp_unavailable
 

@@ -37,6 +37,7 @@ from wbc_jax.sim.sweep import Parameter
 
 from experiments.double_support import JOINT_LIMIT_TOL, joint_ranges
 from wbc_jax.control import MomentumGains
+from wbc_jax.control.controller import POSTURE_KP
 
 
 PARAMETERS = {
@@ -44,8 +45,8 @@ PARAMETERS = {
                            strict_low=True),
     "com_damping_ratio": Parameter(1.0, "", "linear momentum damping K_d^h = 2 zeta omega", 0.0),
     "angular_damping": Parameter(10.0, "1/s", "angular momentum damping K_d^h (angular rows)", 0.0),
-    "posture_kp": Parameter(30.0, "1/s^2", "postural task stiffness (every joint); default: the robot "
-                                          "description's [controller] posture_kp, else 30", 0.0),
+    "posture_kp": Parameter(POSTURE_KP, "1/s^2", "postural task stiffness (every joint); default: the robot "
+                                                "description's [controller] posture_kp, else 30", 0.0),
     "posture_damping_ratio": Parameter(1.0, "", "postural damping kd = 2 zeta sqrt(kp)", 0.0),
     "com_amplitude": Parameter(0.02, "m", "CoM sinusoid amplitude A (eq. 18)"),
     "com_frequency": Parameter(0.15, "Hz", "CoM sinusoid frequency f_r (eq. 18)", 0.0),

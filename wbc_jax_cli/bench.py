@@ -7,7 +7,8 @@ from __future__ import annotations
 
 from wbc_jax_cli.common import (EXIT_INPUT, EXIT_OK, EXIT_USAGE, CliError, Parser, add_common, add_device, add_robot,
                                 apply_device_and_precision, call_main, check_file, check_robot, check_with, counts,
-                                epilog, finite, out_dir, out_file, positive, record_beside, run_recorded)
+                                epilog, finite, options, out_dir, out_file, positive, record_beside,
+                                run_recorded)
 
 
 def _bench_dynamics(args, argv):
@@ -99,17 +100,8 @@ def _bench_qp(args, argv):
     def job():
         from experiments import qp_benchmark
 
-        fwd = ["--robot", args.robot, "--batch", *map(str, args.batch), "--iters", str(args.iters),
-               "--repeats", str(args.repeats), "--out", str(out / "qp_benchmark.json")]
-        if args.feet:
-            fwd += ["--feet", *args.feet]
-        if args.precision == "float32":
-            fwd.append("--float32")
-        if args.ablate_iters:
-            fwd += ["--ablate-iters", *map(str, args.ablate_iters)] + (["--ablate-bounds"] if args.ablate_bounds
-                                                                        else [])
-        if args.warm_iters:
-            fwd += ["--warm-iters", *map(str, args.warm_iters)]
+        fwd = options(args, "robot", "batch", "iters", "repeats", "feet", "ablate_iters", "ablate_bounds", "warm_iters")
+        fwd += ["--out", str(out / "qp_benchmark.json")] + (["--float32"] if args.precision == "float32" else [])
         return call_main(qp_benchmark.main, fwd), {"results": "qp_benchmark.json"}
 
     return run_recorded(out, argv, args, job)
@@ -133,13 +125,8 @@ def _bench_qp_float32_accuracy(args, argv):
     def job():
         from experiments import qp_float32_accuracy
 
-        fwd = ["--robot", args.robot, "--batch", str(args.batch), "--iters", str(args.iters), "--chunk",
-               str(args.chunk), "--out", str(out / "qp_float32_accuracy.json")]
-        for flag in ("seed", "force_reg", "internal_force_reg"):
-            if getattr(args, flag) is not None:
-                fwd += ["--" + flag.replace("_", "-"), str(getattr(args, flag))]
-        if args.feet:
-            fwd += ["--feet", *args.feet]
+        fwd = options(args, "robot", "batch", "iters", "chunk", "seed", "force_reg", "internal_force_reg", "feet")
+        fwd += ["--out", str(out / "qp_float32_accuracy.json")]
         return call_main(qp_float32_accuracy.main, fwd), {"results": "qp_float32_accuracy.json"}
 
     return run_recorded(out, argv, args, job)
@@ -152,15 +139,12 @@ def _bench_sweep_baseline(args, argv):
         check_file(args.design, "design file")
     if args.robot is not None:
         check_robot(args.robot)
-    from experiments.sweep import load_design, normalize_design
+    from experiments.sweep import check_knee_bend, load_design, normalize_design
     from wbc_jax.errors import WbcError
 
     try:  # the design checked before anything is written, as wbc-jax sweep does
-        d = normalize_design(load_design(args.design), size=args.size, duration=args.duration, robot=args.robot)
-        if d.get("knee_bend"):
-            from experiments.sweep import check_knee_bend
-
-            check_knee_bend(d)
+        check_knee_bend(normalize_design(load_design(args.design), size=args.size, duration=args.duration,
+                                         robot=args.robot))
     except WbcError as e:
         raise CliError(str(e), EXIT_INPUT) from None
     out = out_dir(args.out)
@@ -168,10 +152,8 @@ def _bench_sweep_baseline(args, argv):
     def job():
         from experiments import sweep_baseline
 
-        fwd = ["--design", args.design, "--rollouts", str(args.rollouts), "--out", str(out / "sweep_baseline.json")]
-        for flag in ("size", "duration", "robot"):
-            if getattr(args, flag) is not None:
-                fwd += ["--" + flag, str(getattr(args, flag))]
+        fwd = options(args, "design", "rollouts", "size", "duration", "robot")
+        fwd += ["--out", str(out / "sweep_baseline.json")]
         return call_main(sweep_baseline.main, fwd), {"results": "sweep_baseline.json"}
 
     return run_recorded(out, argv, args, job)

@@ -232,6 +232,34 @@ def run_recorded(folder, argv, args, job, record_name="run.json"):
     return code
 
 
+def options(args, *names) -> list:
+    """The options ``names`` of ``args`` as a module's command line: ``--name value`` (a list or
+    tuple: ``--name`` and its values; ``True``: the flag alone), left out where ``None``,
+    ``False`` or empty."""
+    argv = []
+    for n in names:
+        v = getattr(args, n)
+        if v is None or v is False or (isinstance(v, (list, tuple)) and not v):
+            continue
+        flag = "--" + n.replace("_", "-")
+        argv += [flag] if v is True else [flag, *map(str, v)] if isinstance(v, (list, tuple)) else [flag, str(v)]
+    return argv
+
+
+def forward_job(module, argv, out, results):
+    """A job for :func:`run_recorded`: ``main(argv)`` of the module named ``module`` (imported
+    when the job runs), then ``results in OUT``; the record names the result file ``results``."""
+
+    def job():
+        import importlib
+
+        code = call_main(importlib.import_module(module).main, argv)
+        print(f"results in {out}")
+        return code, {"results": results}
+
+    return job
+
+
 def call_main(fn, argv):
     """Call a module's ``main(argv)``; its return value or ``SystemExit`` code as an exit code."""
     try:

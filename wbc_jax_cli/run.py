@@ -12,8 +12,9 @@ import json
 import sys
 
 from wbc_jax_cli.common import (EXIT_FAILED, EXIT_INPUT, EXIT_OK, EXIT_USAGE, CliError, Parser, add_common,
-                                add_progress, add_robot, apply_device_and_precision, call_main, check_file,
-                                check_robot, check_with, epilog, finite, out_dir, positive, run_recorded)
+                                add_progress, add_robot, apply_device_and_precision, check_file,
+                                check_robot, check_with, epilog, finite, forward_job, options, out_dir, positive,
+                                run_recorded)
 
 # --- the summary of a closed-loop run -----------------------------------------------------------------
 
@@ -186,16 +187,9 @@ def _run_identified_model_study(args, argv):
     apply_device_and_precision(args)
     out = out_dir(args.out)
 
-    def job():
-        from experiments import identified_model_study
-
-        fwd = ["--robot", args.robot, "--samples", str(args.samples), "--duration", str(args.duration),
-               "--seed", str(args.seed), "--contact-cases", str(args.contact_cases), "--out", str(out)]
-        code = call_main(identified_model_study.main, fwd)
-        print(f"results in {out}")
-        return code, {"results": "closed_loop_study.json"}
-
-    return run_recorded(out, argv, args, job)
+    fwd = options(args, "robot", "samples", "duration", "seed", "contact_cases") + ["--out", str(out)]
+    return run_recorded(out, argv, args, forward_job("experiments.identified_model_study", fwd, out,
+                                                     "closed_loop_study.json"))
 
 
 QP_VS_ANALYTIC_CONTROLLERS = ("analytic", "qp")
@@ -220,17 +214,9 @@ def _run_qp_vs_analytic(args, argv):
     apply_device_and_precision(args)
     out = out_dir(args.out)
 
-    def job():
-        from experiments import qp_vs_analytic
-
-        fwd = ["--robot", args.robot, "--amplitude", str(args.amplitude), "--frequency", str(args.frequency),
-               "--friction", str(args.friction), "--duration", str(args.duration), "--controllers",
-               ",".join(ctrls), "--out", str(out)] + (["--qp-iters", str(args.qp_iters)] if args.qp_iters else [])
-        code = call_main(qp_vs_analytic.main, fwd)
-        print(f"results in {out}")
-        return code, {"results": "qp_vs_analytic.json"}
-
-    return run_recorded(out, argv, args, job)
+    fwd = options(args, "robot", "amplitude", "frequency", "friction", "duration", "controllers", "qp_iters")
+    fwd += ["--out", str(out)]
+    return run_recorded(out, argv, args, forward_job("experiments.qp_vs_analytic", fwd, out, "qp_vs_analytic.json"))
 
 
 def _run_qp_force_reg(args, argv):
@@ -247,16 +233,9 @@ def _run_qp_force_reg(args, argv):
     apply_device_and_precision(args)
     out = out_dir(args.out)
 
-    def job():
-        from experiments import qp_force_reg
-
-        fwd = ["--values", *map(str, args.values), "--duration", str(args.duration), "--weight", args.weight,
-               "--precision", args.precision, "--out", str(out)]
-        code = call_main(qp_force_reg.main, fwd)
-        print(f"results in {out}")
-        return code, {"results": f"qp_{args.weight}_{args.precision}.json"}
-
-    return run_recorded(out, argv, args, job)
+    fwd = options(args, "values", "duration", "weight", "precision") + ["--out", str(out)]
+    return run_recorded(out, argv, args, forward_job("experiments.qp_force_reg", fwd, out,
+                                                     f"qp_{args.weight}_{args.precision}.json"))
 
 
 def _run_tune(args, argv):
@@ -266,19 +245,9 @@ def _run_tune(args, argv):
     apply_device_and_precision(args)
     out = out_dir(args.out)
 
-    def job():
-        from experiments import tune
-
-        fwd = ["--robot", args.robot, "--out", str(out)]
-        for k in ("duration", "fd_duration", "batch", "heldout", "steps", "lr", "clip"):
-            fwd += ["--" + k.replace("_", "-"), str(getattr(args, k))]
-        if args.precision == "float32":
-            fwd.append("--float32")
-        code = call_main(tune.main, fwd)
-        print(f"results in {out}")
-        return code, {"results": "tune.json"}
-
-    return run_recorded(out, argv, args, job)
+    fwd = options(args, "robot", "duration", "fd_duration", "batch", "heldout", "steps", "lr", "clip")
+    fwd += ["--out", str(out)] + (["--float32"] if args.precision == "float32" else [])
+    return run_recorded(out, argv, args, forward_job("experiments.tune", fwd, out, "tune.json"))
 
 
 # --- the parser --------------------------------------------------------------------------------------
