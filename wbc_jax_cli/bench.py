@@ -190,6 +190,13 @@ def _bench_report(args, argv):
     return run_recorded(folder, argv, args, job, record_name=rec)
 
 
+def _add_robot_and_feet(p):
+    """``--robot`` and ``--feet`` of the QP benchmarks."""
+    add_robot(p)
+    p.add_argument("--feet", nargs=2, default=None, metavar="FRAME",
+                   help="the two foot contacts (default: the robot description's foot contacts)")
+
+
 def register(sub):
     """Add ``bench`` and its benchmarks to the subcommands ``sub`` of ``wbc-jax``."""
     pb = sub.add_parser("bench", help="benchmarks: dynamics, closed loop, identification, loop components, the QP "
@@ -261,9 +268,7 @@ def register(sub):
                       epilog=epilog("wbc-jax bench qp --batch 1 16 --out results/bench_qp",
                                     "Writes OUT/qp_benchmark.json (rewritten after every measurement) and "
                                     "OUT/run.json."))
-    add_robot(p)
-    p.add_argument("--feet", nargs=2, default=None, metavar="FRAME",
-                   help="the two foot contacts (default: the robot description's foot contacts)")
+    _add_robot_and_feet(p)
     p.add_argument("--batch", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096],
                    help="batch sizes (default 1 4 16 64 256 1024 4096)")
     p.add_argument("--iters", type=int, default=30, help="interior-point iterations per solve (default 30)")
@@ -286,9 +291,7 @@ def register(sub):
                       epilog=epilog("wbc-jax bench qp-float32-accuracy --batch 16 --out "
                                     "results/bench_qp_float32_accuracy",
                                     "Writes OUT/qp_float32_accuracy.json and OUT/run.json."))
-    add_robot(p)
-    p.add_argument("--feet", nargs=2, default=None, metavar="FRAME",
-                   help="the two foot contacts (default: the robot description's foot contacts)")
+    _add_robot_and_feet(p)
     p.add_argument("--batch", type=int, default=64, help="random problems solved (default 64)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the random states (default: the batch size, as in bench qp)")
