@@ -154,6 +154,39 @@ def call_main(main, argv):
     return code, out.getvalue(), err.getvalue()
 
 
+def cli_example(*path) -> list:
+    """The example of ``wbc-jax PATH --help`` (the line after ``example:``), as argv without
+    ``wbc-jax``."""
+    import shlex
+
+    from wbc_jax_cli import main as cli
+
+    code, out, err = call_main(cli.main, [*path, "--help"])
+    assert code == 0, err
+    lines = out.splitlines()
+    cmd = lines[lines.index("example:") + 1].strip()
+    assert cmd.startswith("wbc-jax " + " ".join(path)), cmd
+    return shlex.split(cmd)[1:]
+
+
+def moved_results(argv, folder) -> list:
+    """``argv`` with each argument that starts with ``results/`` moved under ``folder``."""
+    return [f"{folder}/{a[len('results/'):]}" if a.startswith("results/") else a for a in argv]
+
+
+def assert_run_record(folder, name="run.json"):
+    """The ``run.json`` record a ``wbc-jax`` job leaves in ``folder``: exit 0, the command, the
+    code and the environment; returns it."""
+    import json
+
+    doc = json.loads((Path(folder) / name).read_text())
+    assert doc["exit_code"] == 0
+    assert doc["command"]["prog"] == "wbc-jax" and doc["command"]["argv"]
+    assert doc["code"]["package_version"] and "git_commit" in doc["code"]
+    assert doc["environment"]["versions"]["jax"] and doc["environment"]["devices"]
+    return doc
+
+
 def run_notebook(path, results, monkeypatch):
     """Execute a notebook at reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``) reading the ``wbc-jax``
     outputs under ``results``; fails on any cell's error."""

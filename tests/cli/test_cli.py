@@ -3,9 +3,12 @@
 Every subcommand's ``--help`` example is taken from the help text and run as written, with its
 ``results/`` folder moved to a temporary one and options that make it tiny appended (argparse
 keeps the last value). The slow examples (the closed-loop experiments, whose compilation takes
-tens of seconds on a CPU, the identification chain, the counterexample) run once, in concurrent
-subprocesses started when this module starts, while the other tests run; the notebooks then read
-what the commands wrote (``WBC_JAX_RESULTS``) at their reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``).
+tens of seconds on a CPU, the identification chain) run once, in concurrent subprocesses started
+when this module starts, while the other tests run; the notebooks then read what the commands
+wrote (``WBC_JAX_RESULTS``) at their reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``). The
+counterexample's example and notebook run in tests/contacts/test_counterexample.py, on the sweep
+its tests compiled; the sweep study's notebook in tests/experiments/test_sweep.py, on the
+reference sweep.
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shlex
 import shutil
 import subprocess
 import sys
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import call_main, run_notebook
+from tests.conftest import assert_run_record, call_main, cli_example, moved_results, run_notebook
 
 from wbc_jax_cli import main as cli
 
@@ -37,7 +39,6 @@ TINY = {
     # the forearms start just above the table: S5 at about 0.6 s, then 1.2 s of regulated arm forces
     ("run", "four-contacts"): ["--duration", "1.8", "--start-elbow-delta", "-0.04", "--posture-ramp", "0.2", "0.5",
                                "--render-frames", "3", "--gif-frames", "2"],
-    ("run", "counterexample"): ["--n-taus", "9"],
     ("identify", "simulate-dataset"): ["--simulator", "prescribed"],  # no MJX compilation
     ("identify", "simulate-log"): ["--duration", "10"],
     ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation",
@@ -71,13 +72,7 @@ def call(*argv):
 
 def example(*path) -> list:
     """The example of ``wbc-jax PATH --help``, as argv (without ``wbc-jax``), results/ moved."""
-    code, out, _ = call(*path, "--help")
-    assert code == 0
-    lines = out.splitlines()
-    i = lines.index("example:")
-    cmd = lines[i + 1].strip()
-    assert cmd.startswith("wbc-jax " + " ".join(path)), cmd
-    return [a.replace("results/", f"{SHARED}/", 1) if a.startswith("results/") else a for a in shlex.split(cmd)[1:]]
+    return moved_results(cli_example(*path), SHARED)
 
 
 def tiny(*path):
@@ -91,7 +86,6 @@ JOBS = {  # name: the examples it runs, in order, in one process
     "double-support": [("run", "double-support")],
     "identify": [("identify", "simulate-dataset"), ("identify", "inertial"), ("identify", "simulate-log"),
                  ("identify", "motors")],
-    "counterexample": [("run", "counterexample")],
     "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "closed-loop"),
                 ("bench", "identification"), ("run", "actuation-study")],
 }
@@ -139,13 +133,7 @@ def closed_loop_run(name):
     return code, argvs[0], log
 
 
-def _run_record(folder, name="run.json"):
-    doc = json.loads((Path(folder) / name).read_text())
-    assert doc["exit_code"] == 0
-    assert doc["command"]["prog"] == "wbc-jax" and doc["command"]["argv"]
-    assert doc["code"]["package_version"] and "git_commit" in doc["code"]
-    assert doc["environment"]["versions"]["jax"] and doc["environment"]["devices"]
-    return doc
+_run_record = assert_run_record
 
 
 # --- help, examples ------------------------------------------------------------------------------------
@@ -276,18 +264,6 @@ def test_identify_examples():
     mt = json.loads((Path(argv[argv.index("--out") + 1]).parent / "motor_log_truth.json").read_text())["motors"]
     kt = np.array([[mp[m]["kt"], mt[m]["kt"]] for m in mt])
     assert np.max(np.abs(kt[:, 0] - kt[:, 1]) / kt[:, 1]) < 0.05
-
-
-def test_counterexample_example():
-    code, argvs, log = job("counterexample")
-    assert code == 0, log[-3000:]
-    argv = argvs[0]
-    folder = Path(argv[argv.index("--out") + 1])
-    m = json.loads((folder / "metrics.json").read_text())
-    assert m["tau_bound_static"] == pytest.approx(m["tau_bound_formula"], rel=1e-9)
-    assert m["gcop_inside_support_hull"] and m["sim_n_taus"] == 9
-    assert (folder / "counterexample.png").stat().st_size > 0
-    _run_record(folder)
 
 
 def test_bench_dynamics_example():
@@ -525,16 +501,15 @@ def test_notebooks_are_stored_without_outputs():
                 assert c.get("outputs") == [] and c.get("execution_count") is None, p.name
 
 
-@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if "sweep" not in p.stem], ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if "sweep" not in p.stem and "counterexample" not in p.stem],
+                         ids=lambda p: p.stem)
 def test_notebook_runs(path, monkeypatch):
-    """Each notebook at reduced size on the examples' results (the sweep study's notebook runs in
-    tests/experiments/test_sweep.py, on the reference sweep)."""
+    """Each notebook at reduced size on the examples' results (the counterexample's and the sweep
+    study's run in tests/contacts/test_counterexample.py and tests/experiments/test_sweep.py)."""
     if "paper" in path.stem:
         for name in ("double-support", "four-contacts"):
             code, _, log = closed_loop_run(name)
             assert code == 0, log[-3000:]
     if "identification" in path.stem:
         assert job("identify")[0] == 0
-    if "counterexample" in path.stem:
-        assert job("counterexample")[0] == 0
     run_notebook(path, SHARED, monkeypatch)

@@ -2,11 +2,13 @@
 
 Statics of the Figure A1 model against the paper's closed forms (A10) and its bound
 ``m g l / 6``; the pivoting dynamics of B.3; the MJX simulation against MuJoCo C and against
-the bound; the model generator's validation; the experiment's CLI.
+the bound; the model generator's validation; the experiment's CLI, its ``--help`` example and its
+notebook.
 """
 
 import json
 import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -18,6 +20,8 @@ from experiments.counterexample_model import (CounterexampleParams, build_counte
 from wbc_jax.errors import ModelError, ShapeError
 
 pytestmark = pytest.mark.slow  # closed-loop simulations of the planar system
+
+ROOT = Path(__file__).resolve().parents[2]
 
 G = 9.81
 # Parameter sets with h = l/2 and width 2h (the paper's choice): different sizes and mass splits.
@@ -255,3 +259,27 @@ def test_cli_writes_metrics_and_reuses_the_compiled_sweep(sim, tmp_path, capsys,
     assert f"{metrics['tau_bound_static']:.10f}" in printed
     # the CLI's sweeps had the tests' batch size: the sweep was compiled once for all of them
     assert ce.make_sweep(sim["p"], sim["config"]).jitted._cache_size() == 1
+
+
+def test_example_writes_its_folder_and_the_notebook_reads_it(sim, tmp_path, monkeypatch):
+    """``wbc-jax run counterexample``'s ``--help`` example as written (``results/`` moved to a
+    temporary folder, ``--n-taus`` at the tests' batch size: the sweep compiled above), with its
+    plot; then notebooks/02_counterexample.ipynb at its reduced size on what it wrote."""
+    from tests.conftest import assert_run_record, call_main, cli_example, moved_results, run_notebook
+
+    from wbc_jax_cli import main as cli
+
+    argv = moved_results(cli_example("run", "counterexample"), tmp_path) + ["--n-taus", str(N_TAUS)]
+    code, _, err = call_main(cli.main, argv)
+    assert code == 0, err[-3000:]
+    folder = Path(argv[argv.index("--out") + 1])
+    assert folder.parent == tmp_path
+    m = json.loads((folder / "metrics.json").read_text())
+    assert m["tau_bound_static"] == pytest.approx(m["tau_bound_formula"], rel=1e-9)
+    assert m["gcop_inside_support_hull"] and m["sim_n_taus"] == N_TAUS
+    assert (folder / "counterexample.png").stat().st_size > 0
+    assert_run_record(folder)
+    assert ce.make_sweep(sim["p"], sim["config"]).jitted._cache_size() == 1
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in folder.iterdir())
+    run_notebook(ROOT / "notebooks" / "02_counterexample.ipynb", tmp_path, monkeypatch)
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in folder.iterdir()) == before  # read, not rewritten
