@@ -165,7 +165,7 @@ def cli_example(*path) -> list:
     assert code == 0, err
     lines = out.splitlines()
     cmd = lines[lines.index("example:") + 1].strip()
-    assert cmd.startswith("wbc-jax " + " ".join(path)), cmd
+    assert (cmd + " ").startswith("wbc-jax " + " ".join(path) + " "), cmd
     return shlex.split(cmd)[1:]
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import call_main
+from tests.conftest import assert_run_record, call_main, cli_example
 from wbc_jax_cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -30,14 +30,7 @@ def call(*argv):
     return call_main(cli.main, argv)
 
 
-def example(*path) -> list:
-    """The example of ``wbc-jax PATH --help`` as argv (without ``wbc-jax``)."""
-    code, out, err = call(*path, "--help")
-    assert code == 0, err
-    lines = out.splitlines()
-    cmd = lines[lines.index("example:") + 1].strip()
-    assert cmd.startswith("wbc-jax " + " ".join(path) + " "), cmd
-    return shlex.split(cmd)[1:]
+example = cli_example
 
 
 def _moved(argv, folder):
@@ -48,11 +41,8 @@ def _moved(argv, folder):
 
 
 def _run_record(path):
-    doc = json.loads(Path(path).read_text())
-    assert doc["exit_code"] == 0
-    assert doc["command"]["prog"] == "wbc-jax" and doc["command"]["argv"]
-    assert "git_commit" in doc["code"] and doc["environment"]["versions"]["jax"]
-    return doc
+    """The ``run.json``-style record at ``path`` (a file), checked as every job's."""
+    return assert_run_record(Path(path).parent, Path(path).name)
 
 
 @pytest.mark.parametrize("path", COMMANDS, ids=" ".join)
