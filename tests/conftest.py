@@ -206,9 +206,9 @@ def run_notebook(path, results, monkeypatch):
 
 # The order in which the test files are handed to the two workers (scripts/test.sh: ``-n 2 --dist
 # loadfile --no-loadscope-reorder``; each file runs whole on one worker): the longest first, so
-# that the last files to finish are short ones. test_cli.py leads: it starts its slow examples in
-# subprocesses when it starts, and they then run beside every other file. The rest by their CPU
-# time on a 2-core machine (files not named here come last, in collection order).
+# that the last files to finish are short ones. test_cli.py leads (its slow examples run in its
+# worker, one after the other), the rest by their CPU time on a 2-core machine (files not named
+# here come last, in collection order).
 FILE_ORDER = ("test_cli.py", "test_sweep.py", "test_identification.py", "test_stop_at_fall.py",
               "test_dynamics_identities.py", "test_closed_loop_actuation.py", "test_motor_fitting.py",
               "test_control.py", "test_controller.py", "test_talos_closed_loop.py", "test_estimation.py", "test_counterexample.py",

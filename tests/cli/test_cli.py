@@ -3,10 +3,9 @@
 Every subcommand's ``--help`` example is taken from the help text and run as written, with its
 ``results/`` folder moved to a temporary one and options that make it tiny appended (argparse
 keeps the last value). The slow examples (the closed-loop experiments, whose compilation takes
-tens of seconds on a CPU, the identification chain) run once, in concurrent subprocesses started
-when this module starts, while the other tests run; the notebooks then read what the commands
-wrote (``WBC_JAX_RESULTS``) at their reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``). The
-counterexample's example and notebook run in tests/contacts/test_counterexample.py, on the sweep
+tens of seconds on a CPU, the identification chain) run once, in this process, when a test first
+needs them; the notebooks then read what the commands wrote (``WBC_JAX_RESULTS``) at their
+reduced size (``WBC_JAX_NOTEBOOK_SMALL=1``). The counterexample's example and notebook run in tests/contacts/test_counterexample.py, on the sweep
 its tests compiled; the sweep study's notebook in tests/experiments/test_sweep.py, on the
 reference sweep.
 """
@@ -79,9 +78,9 @@ def tiny(*path):
     return example(*path) + TINY.get(tuple(path), [])
 
 
-# --- the slow examples, in subprocesses started together when the module starts --------------------------
+# --- the slow examples, run in this process when a test first needs them ----------------------------------
 
-JOBS = {  # name: the examples it runs, in order, in one process
+JOBS = {  # name: the examples it runs, in order
     "four-contacts": [("run", "four-contacts")],
     "double-support": [("run", "double-support")],
     "identify": [("identify", "simulate-dataset"), ("identify", "inertial"), ("identify", "simulate-log"),
@@ -89,43 +88,32 @@ JOBS = {  # name: the examples it runs, in order, in one process
     "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "closed-loop"),
                 ("bench", "identification"), ("run", "actuation-study")],
 }
-RUNNER = ("import sys, json\nfrom wbc_jax_cli.main import main\nfor argv in json.loads(sys.argv[1]):\n"
-          "    code = main(argv)\n    print('EXIT', code, flush=True)\n    if code:\n        sys.exit(code)\n")
-
-
-@functools.lru_cache(maxsize=None)
-def _processes():
-    procs = {}
-    for name, paths in JOBS.items():
-        argvs = [tiny(*p) for p in paths]
-        log = open(SHARED / f"{name}.log", "w")
-        procs[name] = (subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(argvs)], cwd=ROOT, env=_env(),
-                                        stdout=log, stderr=subprocess.STDOUT), argvs, log)
-    return procs
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _start_jobs(request):
-    """Start the slow examples at once when a selected test needs them; stop them at the end."""
-    if any(k in item.name for item in request.session.items for k in ("example", "render", "notebook_runs")):
-        _processes()
+def _shared_results():
+    """The examples' results/ folder, removed when the module's tests are done."""
     yield
-    if _processes.cache_info().currsize:
-        for proc, _, log in _processes().values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            log.close()
     shutil.rmtree(SHARED, ignore_errors=True)
 
 
 @functools.lru_cache(maxsize=None)
 def job(name):
-    """``(exit code, [argv of each example], log)`` of a slow job, once it has finished."""
-    proc, argvs, log = _processes()[name]
-    code = proc.wait(timeout=1200)
-    log.flush()
-    return code, argvs, (SHARED / f"{name}.log").read_text()
+    """``(exit code, [argv of each example], log)`` of a slow job: its examples run in order in
+    this process (stopping at the first that fails), the log their stdout and stderr, each
+    followed by ``EXIT <code>``. In this process rather than in concurrent subprocesses: on a
+    2-core machine the extra processes only compete with the two test workers, and each of them
+    would import JAX and MuJoCo and compile the robot's setup again."""
+    argvs = [tiny(*p) for p in JOBS[name]]
+    parts, code = [], 0
+    for argv in argvs:
+        code, out, err = call(*argv)
+        parts += [out, err, f"EXIT {code}\n"]
+        if code:
+            break
+    log = "".join(parts)
+    (SHARED / f"{name}.log").write_text(log)
+    return code, argvs, log
 
 
 def closed_loop_run(name):
