@@ -42,7 +42,6 @@ TINY = {
     ("identify", "simulate-log"): ["--duration", "10"],
     ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation",
                             "--no-single"],
-    ("run", "actuation-study"): ["--duration", "1.05", "--log-duration", "4"],
     ("run", "estimation-noise"): ["--cases", "6"],
     ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
@@ -86,8 +85,8 @@ JOBS = {  # name: the examples it runs, in order
     "identify": [("identify", "simulate-dataset"), ("identify", "inertial"), ("identify", "simulate-log"),
                  ("identify", "motors")],
     "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "closed-loop"),
-                ("bench", "identification"), ("run", "actuation-study")],
-}
+                ("bench", "identification")],
+}  # (run actuation-study's example: tests/sim/test_closed_loop_actuation.py, on the program its tests compiled)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -270,11 +269,11 @@ def _out(argv):
 
 
 def test_study_and_benchmark_examples():
-    """The examples of run estimation-noise / actuation-study and bench loop-components /
-    closed-loop / identification, each at a tiny size: every one exits 0 and leaves its files."""
+    """The examples of run estimation-noise and bench loop-components / closed-loop /
+    identification, each at a tiny size: every one exits 0 and leaves its files."""
     code, argvs, log = job("studies")
-    assert code == 0 and log.count("EXIT 0") == 5, log[-3000:]
-    noise, loopc, closed, ident, act = (_out(a) for a in argvs)
+    assert code == 0 and log.count("EXIT 0") == 4, log[-3000:]
+    noise, loopc, closed, ident = (_out(a) for a in argvs)
     m = json.loads((noise / "metrics.json").read_text())
     assert m["force_error_N"]["median"] > 0 and np.isfinite(m["force_error_N"]["median"])
     assert _run_record(noise)["options"]["cases"] == 6
@@ -291,15 +290,7 @@ def test_study_and_benchmark_examples():
     assert 0 < doc["base_parameters"]["n_base"] < doc["base_parameters"]["n_parameters"]
     assert doc["held_out_ft"] and "contact_wrench_estimation" in doc
     assert _run_record(ident)["options"]["samples"] == 300
-    doc = json.loads((act / "actuation_study.json").read_text())
-    assert {"a_true", "b_nominal", "c_fitted"} <= set(doc["rows"]) and doc["duration_s"] == pytest.approx(1.05)
-    assert not any(r["fell"] for r in doc["rows"].values())
-    assert doc["rows"]["a_true"]["coefficient_error"]["max"] == 0.0
-    assert doc["rows"]["b_nominal"]["coefficient_error"]["max"] > 0.0
-    assert (act / "true_motor_parameters.json").is_file() and (act / "fitted_motor_parameters.json").is_file()
-    table = (act / "actuation_study.md").read_text()
-    assert all(doc["labels"][r] in table for r in doc["rows"])
-    for folder in (loopc, closed, act):
+    for folder in (loopc, closed):
         _run_record(folder)
 
 

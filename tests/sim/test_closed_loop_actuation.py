@@ -1,8 +1,9 @@
 """The closed loop through the motors (eq. 3-4) at a short horizon: voltages from the F/T-based
 torque estimate and eq. 4, joint torques from the true motor model in MJX.
 
-One compiled batch of four rollouts (0.3 s, the CoM reference moving from t = 0), the plant's
-true coefficients 30 % off nominal (seeded):
+One compiled batch of five rollouts of the actuation study's double-support setup
+(:func:`experiments.actuation_study.rows_program`, 1.05 s: 1 s of standing, then the CoM
+sinusoid), the plant's true coefficients 30 % off nominal (seeded):
 
 0. the controller with the true coefficients, accelerations from finite differences (the loop
    a real robot can run);
@@ -11,10 +12,16 @@ true coefficients 30 % off nominal (seeded):
    taken against the previous period's target (the two diagnostic switches), to check the
    estimator and the PI wiring against identities;
 3. bad values inside the loop (NaN controller coefficients and a NaN acceleration switch, which
-   the host-side checks would refuse): the documented fallbacks must keep the plant finite.
+   the host-side checks would refuse): the documented fallbacks must keep the plant finite;
+4. every coefficient 30 % above the true one.
+
+The study's own example (``wbc-jax run actuation-study``) runs here too, on the program this
+batch compiled (the same setup and row count: JAX's compilation cache holds it).
 """
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -22,20 +29,22 @@ import numpy as np
 import pytest
 
 import wbc_jax
-from wbc_jax.sim import FAST_COMPILE_OPTIONS, LoopConfig, rollout
+from tests.conftest import assert_run_record, call_main, cli_example, moved_results
 from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
+from experiments.actuation_study import rows_program
 from experiments.double_support import setup as ds_setup
 from wbc_jax import actuation
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
-DURATION = 0.3
+DURATION = 1.05  # the study's example's (tests/cli/test_cli.py's tiny size: the settling second and a bit)
+N_ROWS = 5  # the study's rows (a_true, b_nominal, b_true_x1.3, b_true_x0.7, c_fitted)
 
 
 def simulate_rows(duration=DURATION):
-    """The four rows of the module doc, in one vmapped rollout; returns the setup and the logs."""
-    e = ds_setup(duration=duration)
-    cfg = LoopConfig(duration=duration, settle=0.0)
+    """The rows of the module doc, in one vmapped rollout; returns the setup and the logs."""
+    e = ds_setup("iCubGazeboV2_5", duration=duration, ft_noise=0.0, ft_noise_torque=None)  # as the study's
+    cfg = e["cfg"]
     robot = e["robot"]
     tr = actuation.robot_transmission(robot)
     true = true_motor_coefficients(tr, seed=0, spread=0.3)
@@ -43,14 +52,12 @@ def simulate_rows(duration=DURATION):
     nan = jnp.asarray(jnp.nan)
     rows = [act, act.replace(coeffs=true.scaled(0.7)),
             act.replace(plant_acceleration=jnp.asarray(1.0), delay_compensation=jnp.asarray(1.0)),
-            act.replace(coeffs=true.scaled(nan), plant_acceleration=nan)]
+            act.replace(coeffs=true.scaled(nan), plant_acceleration=nan), act.replace(coeffs=true.scaled(1.3))]
+    assert len(rows) == N_ROWS
     acts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
-    key = jax.random.PRNGKey(0)
-    run = jax.jit(jax.vmap(lambda a: rollout(robot, e["plant"], e["params"], cfg, e["qpos0"], key, actuation=a,
-                                             sole_centres=e["centres"])))
-    compiled = run.lower(acts).compile(FAST_COMPILE_OPTIONS)  # short horizon: compilation dominates
-    logs = jax.tree_util.tree_map(np.asarray, compiled(acts))
-    return dict(e, cfg=cfg, tr=tr, true=true, act=act, logs=logs, compiled=compiled, acts=acts)
+    program = rows_program(e, acts)
+    logs = jax.tree_util.tree_map(np.asarray, program(acts))
+    return dict(e, cfg=cfg, tr=tr, true=true, act=act, logs=logs, acts=acts, program=program)
 
 
 @pytest.fixture(scope="module")
@@ -64,10 +71,10 @@ def _rms(x):
 
 def test_motor_loop_is_finite_and_stands(loop):
     logs, robot = loop["logs"], loop["robot"]
-    logs = {k: v[:3] for k, v in logs.items()}
+    logs = {k: v[[0, 1, 2, 4]] for k, v in logs.items()}  # (row 3 is the NaN one)
     n_steps = loop["cfg"].n_control
     for k in ("tau", "tau_hat", "voltage", "tau_applied", "torque_integral"):
-        assert logs[k].shape == (3, n_steps, robot.n_joints) and np.all(np.isfinite(logs[k])), k
+        assert logs[k].shape == (4, n_steps, robot.n_joints) and np.all(np.isfinite(logs[k])), k
     assert np.all(logs["actuation_ok"]) and np.all(logs["tsid_ok"])
     # the first step has no previous velocity: feed-forward only; every later estimate is used
     assert not np.any(logs["estimate_ok"][:, 0]) and np.all(logs["estimate_ok"][:, 1:])
@@ -80,10 +87,10 @@ def test_motor_loop_is_finite_and_stands(loop):
 
 
 def test_each_lane_is_its_own_rollout(loop):
-    """The same four rows in another order (each in another lane of the vmapped rollout, the NaN
+    """The same five rows in another order (each in another lane of the vmapped rollout, the NaN
     row among them) give the same logs, permuted: nothing leaks between robots of a batch."""
-    perm = np.array([2, 3, 0, 1])
-    again = loop["compiled"](jax.tree_util.tree_map(lambda x: x[perm], loop["acts"]))  # same shapes: no recompile
+    perm = np.array([2, 3, 4, 0, 1])
+    again = loop["program"](jax.tree_util.tree_map(lambda x: x[perm], loop["acts"]))  # same shapes: no recompile
     for k in ("tau", "tau_applied", "voltage", "base_height", "foot_wrench_world", "qpos"):
         np.testing.assert_allclose(np.asarray(again[k]), loop["logs"][k][perm], rtol=1e-6, atol=1e-9, err_msg=k)
 
@@ -92,7 +99,7 @@ def test_true_coefficients_track_better_than_30_percent_off(loop):
     logs, tr, act = loop["logs"], loop["tr"], loop["act"]
     err = logs["tau_applied"][:, 1:] - logs["tau"][:, 1:]
     rms_true, rms_off = _rms(err[0]), _rms(err[1])
-    assert rms_true < rms_off, (rms_true, rms_off)
+    assert rms_true < rms_off and rms_true < _rms(err[4]), (rms_true, rms_off, _rms(err[4]))  # 30 % low, high
     # the PI of eq. 4 removes part of the model error: row 1 tracks better than its own feed-forward
     # alone would (eq. 3 inverted with the true coefficients for the feed-forward voltage of the model)
     T, Tinv = np.asarray(tr.T), np.asarray(tr.T_inv)
@@ -220,12 +227,18 @@ def test_fallbacks_keep_nan_away_from_the_plant(loop):
     for k in ("tau_applied", "tau_applied_at_sample", "qpos_sample", "qdot_sample", "base_height",
               "foot_wrench_world"):
         assert np.all(np.isfinite(logs[k][3])), k
-    # zero voltage: the plant torque is minus the true friction at the sampled velocity (eq. 3)
+    # zero voltage: the plant torque is minus the true friction at the sampled velocity (eq. 3),
+    # within the actuators' range (MuJoCo clips the joint torque plus the cancelled damping to
+    # ctrlrange: a collapsing robot back-drives its motors fast enough to reach it)
     Tinv = np.asarray(tr.T_inv)
-    thd = logs["qdot_sample"][3, 1:] @ Tinv.T
+    qd = logs["qdot_sample"][3, 1:]
+    thd = qd @ Tinv.T
     fric = np.asarray(actuation.friction_voltage(act.true_coeffs, thd, act.plant_k_s))
-    np.testing.assert_allclose(logs["tau_applied_at_sample"][3, 1:], (-fric / np.asarray(act.true_coeffs.kt)) @ Tinv,
-                               rtol=0, atol=1e-9)
+    m = loop["plant"].mj_model
+    damping = m.dof_damping[m.nv - qd.shape[1]:]
+    lo, hi = np.where(m.actuator_ctrllimited[:, None] > 0, m.actuator_ctrlrange, [-np.inf, np.inf]).T
+    want = np.clip((-fric / np.asarray(act.true_coeffs.kt)) @ Tinv + damping * qd, lo, hi) - damping * qd
+    np.testing.assert_allclose(logs["tau_applied_at_sample"][3, 1:], want, rtol=0, atol=1e-9)
 
 
 def test_bad_parameter_files_are_refused_at_build_time(loop, tmp_path):
@@ -250,3 +263,26 @@ def test_bad_parameter_files_are_refused_at_build_time(loop, tmp_path):
     good = actuation.save_motor_parameters(tmp_path / "good.json", robot, tr, c)
     act = make_motor_actuation(robot, plant, cfg, good, c)
     np.testing.assert_allclose(np.asarray(act.coeffs.to_array()), np.asarray(c.to_array()), rtol=1e-15)
+
+
+def test_actuation_study_example_writes_its_folder(loop, tmp_path):
+    """``wbc-jax run actuation-study``'s example at its tiny size (1.05 s, a 4 s excitation log),
+    run after :func:`simulate_rows` compiled the same batched rollout: every row's metrics, the
+    true and fitted parameter files, the table; no row falls."""
+    argv = moved_results(cli_example("run", "actuation-study"), tmp_path) + ["--duration", str(DURATION),
+                                                                             "--log-duration", "4"]
+    from wbc_jax_cli import main as cli
+
+    code, out, err = call_main(cli.main, argv)
+    assert code == 0, err[-3000:]
+    act = Path(argv[argv.index("--out") + 1])
+    doc = json.loads((act / "actuation_study.json").read_text())
+    assert {"a_true", "b_nominal", "c_fitted"} <= set(doc["rows"]) and doc["duration_s"] == pytest.approx(DURATION)
+    assert len(doc["rows"]) == N_ROWS and doc["batch"] == N_ROWS
+    assert not any(r["fell"] for r in doc["rows"].values())
+    assert doc["rows"]["a_true"]["coefficient_error"]["max"] == 0.0
+    assert doc["rows"]["b_nominal"]["coefficient_error"]["max"] > 0.0
+    assert (act / "true_motor_parameters.json").is_file() and (act / "fitted_motor_parameters.json").is_file()
+    table = (act / "actuation_study.md").read_text()
+    assert all(doc["labels"][r] in table for r in doc["rows"])
+    assert_run_record(act)

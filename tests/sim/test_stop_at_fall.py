@@ -4,10 +4,13 @@ Two rollouts of the double-support experiment (float64, ideal actuation, 0.6 s):
 sideways by 32 N s at 0.02 s (it tips over), one not pushed (it stands). The in-loop metrics
 with ``stop_at_fall`` are checked against the reducer folded over the full logs of the same
 rollouts without it: the standing rollout's over every control period, the fallen one's up to
-and including the period of its fall. The MuJoCo C baseline stops at the fall too and counts
+and including the period of its fall. Both come from one compiled rollout (``with_logs``),
+vmapped over four rows: the two rollouts with the stop (their metrics) and without it (their
+logs), the stop a traced flag per row. The MuJoCo C baseline stops at the fall too and counts
 the same simulated time.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -19,7 +22,8 @@ import pytest
 from wbc_jax.errors import DesignError
 
 from experiments import sweep
-from experiments.sweep_loop import METRICS, PARAMETERS, rollout_inputs, rollout_logs, rollout_metrics
+from experiments.sweep_loop import METRICS, PARAMETERS, rollout_inputs
+from wbc_jax.sim import rollout
 
 pytestmark = pytest.mark.slow  # closed loops / examples: in the full suite, not in -m 'not slow'
 
@@ -41,18 +45,24 @@ def _design(stop):
 def runs():
     from wbc_jax.sim import FAST_COMPILE_OPTIONS
 
-    d_stop, d_full = _design(True), _design(False)
+    d_stop = _design(True)
     table = sweep.expand_design(d_stop)
     P = {k: jnp.asarray(table[k]) for k in PARAMETERS}
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(d_stop["seed"]), i))(jnp.arange(2))
-    b_stop, b_full = sweep._base(d_stop), sweep._base(d_full)
+    b_stop = sweep._base(d_stop)  # (the design's stop_at_fall acts through the reducer's stops only)
 
-    def compiled(fn, base):
-        f = jax.jit(jax.vmap(lambda p, k: fn(base, p, k)))
-        return f.lower(P, keys).compile(compiler_options=FAST_COMPILE_OPTIONS)
+    def both(p, k, stop):
+        """The metrics (the stop as the traced flag ``stop``) and the logs of one rollout."""
+        args, kwargs, reducer = rollout_inputs(b_stop, p, k)
+        return rollout(*args, **kwargs, reducer=dataclasses.replace(reducer, stops=stop), with_logs=True)
 
-    metrics = jax.tree_util.tree_map(np.asarray, compiled(rollout_metrics, b_stop)(P, keys))
-    logs = jax.tree_util.tree_map(np.asarray, compiled(rollout_logs, b_full)(P, keys))
+    two = lambda x: jnp.concatenate([x, x])  # noqa: E731 - rows 0, 1 with the stop; 2, 3 without
+    P4, keys4 = jax.tree_util.tree_map(two, P), two(keys)
+    stop4 = jnp.asarray([True, True, False, False])
+    f = jax.jit(jax.vmap(both)).lower(P4, keys4, stop4).compile(compiler_options=FAST_COMPILE_OPTIONS)
+    metrics4, logs4 = jax.tree_util.tree_map(np.asarray, f(P4, keys4, stop4))
+    metrics = {k: v[:2] for k, v in metrics4.items()}
+    logs = {k: v[2:] for k, v in logs4.items()}
     fold = jax.jit(functools.partial(_fold_traced, b_stop))  # (one compilation for every row and horizon)
     return dict(d=d_stop, table=table, P=P, keys=keys, base=b_stop, metrics=metrics, logs=logs, fold=fold)
 
@@ -77,6 +87,11 @@ def _fold(runs, r, logs, n):
 
 def _row(tree, r):
     return jax.tree_util.tree_map(lambda x: x[r], tree)
+
+
+def test_with_logs_needs_a_reducer():
+    with pytest.raises(ValueError, match="with_logs returns a reducer's result"):
+        rollout(None, None, None, None, None, None, with_logs=True)
 
 
 def test_design_key_is_checked_and_absent_when_false():

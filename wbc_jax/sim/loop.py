@@ -61,7 +61,7 @@ PARK_HEIGHT = 10.0  # m: a stopped rollout's plant is parked this far above its 
 @full_float32_matmuls
 def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos0, key,
             actuation=ideal_actuation, sole_centres=None, arm_points=None, *, reducer=None, disturbance=None,
-            ft_bias=None):
+            ft_bias=None, with_logs=False):
     """Simulate ``cfg.duration`` seconds; returns per-control-step logs (arrays, time first).
 
     ``actuation``: an actuation layer (:class:`IdealActuation`, :class:`MotorActuation`) or a
@@ -94,12 +94,20 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
       no contact and no active constraint, so a batched constraint solver, which iterates
       until its slowest problem has converged, is not held up by it) and ``update`` is no
       longer applied (e.g. the sweeps' ``MetricsReducer`` with
-      ``stop_at_fall``: a fallen robot stops at its fall);
+      ``stop_at_fall``: a fallen robot stops at its fall). ``stops`` may also be a traced
+      boolean (a ``vmap``-ed row of them): one compiled rollout then serves rows that stop and
+      rows that do not (a row whose flag is false runs as without ``stops``);
+    * ``with_logs`` (with a ``reducer``): return ``(finalize(...), logs)``, the reduction and
+      the stacked per-step logs of the same rollout (for checking a reduction against its logs,
+      or looking into one row of a sweep); a stopped rollout's logs after its stop are those of
+      the parked plant;
     * ``disturbance``: ``fn(plant_m, d) -> xfrc_applied`` (nbody, 6), the external wrenches
       (MuJoCo ``xfrc_applied``: world force and torque at each body's CoM) during the plant step
       that starts from ``d`` (``d.time`` is the simulated time), e.g. a push on the base;
     * ``ft_bias``: (6, 6) constant offsets added to the F/T readings (after the noise).
     """
+    if with_logs and reducer is None:
+        raise ValueError("rollout: with_logs returns a reducer's result beside the logs: give a reducer")
     if not hasattr(actuation, "command"):
         actuation = IdealActuation(actuation)
     sampled = bool(getattr(actuation, "uses_sample_state", False))
@@ -122,7 +130,8 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     def joint_torque(d):
         return (d.qfrc_actuator + d.qfrc_passive)[m.nv - nj:]
 
-    stops = bool(getattr(reducer, "stops", False))
+    stop_flag = getattr(reducer, "stops", False)
+    stops = not (isinstance(stop_flag, (bool, np.bool_)) and not stop_flag)  # False: no parking code at all
     park_qpos = d0.qpos.at[2].add(PARK_HEIGHT)
 
     def plant_step(d, command, first, halted):
@@ -194,6 +203,8 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         d, command, ctl, pre, acc, pending = carry
         first = i == 0
         halted = reducer.halted(acc) if stops else False
+        if stops and not isinstance(stop_flag, (bool, np.bool_)):
+            halted = halted & stop_flag  # a traced flag: this row stops only if it is true
         d, pre, plant_log = plant_period(d, command, pre, first, halted)
         log = dict(pending, **plant_log)  # period i - 1
         scan_tick(i - 1)  # progress bars (a no-op unless one is active when the loop is traced)
@@ -201,7 +212,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         if reducer is not None:
             keep = (first | halted) if stops else first
             acc = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), acc, reducer.update(acc, log))
-            return (d, command, ctl, pre, acc, pending), None
+            return (d, command, ctl, pre, acc, pending), (log if with_logs else None)
         return (d, command, ctl, pre, acc, pending), log
 
     pre0 = (d0.qpos, d0.qvel) if sampled else ()
@@ -213,9 +224,10 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(controller_period, d0, ctl0, pre0, 0))
     init = (d0, command0, ctl0, pre0, acc0, pending0)
     carry, logs = jax.lax.scan(step, init, jnp.arange(cfg.n_control + 1))
+    logs = jax.tree_util.tree_map(lambda x: x[1:], logs)
     if reducer is not None:
-        return reducer.finalize(carry[4])
-    return jax.tree_util.tree_map(lambda x: x[1:], logs)
+        return (reducer.finalize(carry[4]), logs) if with_logs else reducer.finalize(carry[4])
+    return logs
 
 
 def _controller_config(cfg: ControllerConfig) -> ControllerConfig:
