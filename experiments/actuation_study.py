@@ -109,12 +109,13 @@ def markdown_table(rows: dict) -> str:
     return "\n".join(lines)
 
 
-def rows_program(e, acts):
-    """The study's batched rollout, compiled: the double-support setup ``e``
+def rows_fn(e):
+    """The study's batched rollout: ``fn(acts)`` runs the double-support setup ``e``
     (:func:`experiments.double_support.setup`) once per row of ``acts``, a
     :class:`~wbc_jax.actuation.MotorActuation` whose array leaves are stacked along a first
-    axis, every row with the same F/T noise draws (``PRNGKey(0)``); called with such ``acts``
-    it returns the logs of :func:`wbc_jax.sim.rollout`, the row first."""
+    axis, every row with the same F/T noise draws (``PRNGKey(0)``), and returns the logs of
+    :func:`wbc_jax.sim.rollout`, the row first. ``jax.jit(rows_fn(e))`` compiles the program
+    the study runs."""
     from wbc_jax.sim import rollout
 
     robot, plant, params, cfg, qpos0, centres = (e[k] for k in ("robot", "plant", "params", "cfg", "qpos0", "centres"))
@@ -123,22 +124,12 @@ def rows_program(e, acts):
     def one(act):
         return rollout(robot, plant, params, cfg, qpos0, key, actuation=act, sole_centres=centres)
 
-    return jax.jit(jax.vmap(one)).lower(acts).compile()
-
-
-def rollout_rows(e, acts):
-    """``(logs, compile_s, run_s)`` of :func:`rows_program` run on ``acts``, its compilation
-    timed apart."""
-    t0 = time.perf_counter()
-    program = rows_program(e, acts)
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    logs = jax.block_until_ready(program(acts))
-    return logs, t_compile, time.perf_counter() - t0
+    return jax.vmap(one)
 
 
 def run(args):
     jax.config.update("jax_enable_x64", True)
+    from wbc_jax.sim import compile_and_run
     from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
     from experiments.double_support import evaluate, setup
     from wbc_jax.actuation import MotorCoefficients, robot_transmission, nominal_coefficients, save_motor_parameters
@@ -169,7 +160,7 @@ def run(args):
     names = ROWS + (DIAGNOSTIC_ROWS if args.diagnostics else ())
     acts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[acts[r] for r in names])
     t0 = time.perf_counter()
-    logs, t_compile, t_run = rollout_rows(e, acts)
+    logs, t_compile, t_run = compile_and_run(rows_fn(e), acts)
     logs = jax.tree_util.tree_map(np.asarray, logs)
     rows = {}
     for i, name in enumerate(names):

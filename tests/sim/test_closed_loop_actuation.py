@@ -2,7 +2,7 @@
 torque estimate and eq. 4, joint torques from the true motor model in MJX.
 
 One compiled batch of five rollouts of the actuation study's double-support setup
-(:func:`experiments.actuation_study.rows_program`, 1.05 s: 1 s of standing, then the CoM
+(:func:`experiments.actuation_study.rows_fn`, 1.05 s: 1 s of standing, then the CoM
 sinusoid), the plant's true coefficients 30 % off nominal (seeded):
 
 0. the controller with the true coefficients, accelerations from finite differences (the loop
@@ -31,7 +31,7 @@ import pytest
 import wbc_jax
 from tests.conftest import assert_run_record, call_main, cli_example, moved_results
 from wbc_jax.actuation import make_motor_actuation, true_motor_coefficients
-from experiments.actuation_study import rows_program
+from experiments.actuation_study import rows_fn
 from experiments.double_support import setup as ds_setup
 from wbc_jax import actuation
 
@@ -55,7 +55,7 @@ def simulate_rows(duration=DURATION):
             act.replace(coeffs=true.scaled(nan), plant_acceleration=nan), act.replace(coeffs=true.scaled(1.3))]
     assert len(rows) == N_ROWS
     acts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
-    program = rows_program(e, acts)
+    program = jax.jit(rows_fn(e)).lower(acts).compile()  # the study's program (compile_and_run's)
     logs = jax.tree_util.tree_map(np.asarray, program(acts))
     return dict(e, cfg=cfg, tr=tr, true=true, act=act, logs=logs, acts=acts, program=program)
 

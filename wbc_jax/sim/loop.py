@@ -131,7 +131,8 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         return (d.qfrc_actuator + d.qfrc_passive)[m.nv - nj:]
 
     stop_flag = getattr(reducer, "stops", False)
-    stops = not (isinstance(stop_flag, (bool, np.bool_)) and not stop_flag)  # False: no parking code at all
+    traced_stop = not isinstance(stop_flag, (bool, np.bool_))
+    stops = traced_stop or bool(stop_flag)  # False: no parking code at all
     park_qpos = d0.qpos.at[2].add(PARK_HEIGHT)
 
     def plant_step(d, command, first, halted):
@@ -203,7 +204,7 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
         d, command, ctl, pre, acc, pending = carry
         first = i == 0
         halted = reducer.halted(acc) if stops else False
-        if stops and not isinstance(stop_flag, (bool, np.bool_)):
+        if traced_stop:
             halted = halted & stop_flag  # a traced flag: this row stops only if it is true
         d, pre, plant_log = plant_period(d, command, pre, first, halted)
         log = dict(pending, **plant_log)  # period i - 1
