@@ -308,7 +308,8 @@ class Runner(ChunkRunner):
     """The balancing experiments' chunk runner: one rollout is
     :func:`experiments.sweep_loop.rollout_metrics` of the design's base experiment."""
 
-    def __init__(self, d, devices, micro_batch=None, memory_limit=None, fast_compile=False, log=print):
+    def __init__(self, d, devices, micro_batch=None, memory_limit=None, fast_compile=False, log=print, slots=None,
+                 swap_every=1):
         from experiments.sweep_loop import PARAMETERS
 
         devices = list(devices)
@@ -319,30 +320,55 @@ class Runner(ChunkRunner):
             raise _errors().DesignError(f"--micro-batch {micro_batch}: the warp plant on {len(devices)} CPU devices "
                                         "takes one rollout per vmap (--micro-batch 1), or run it on one device "
                                         "(--devices 1)")
-        super().__init__(d, devices, tuple(PARAMETERS), micro_batch, memory_limit, fast_compile, log, one_world)
+        if one_world and (slots or 1) > 1:
+            raise _errors().DesignError(f"--slots {slots}: the warp plant on {len(devices)} CPU devices takes one "
+                                        "rollout per vmap (--slots 1), or run it on one device (--devices 1)")
+        super().__init__(d, devices, tuple(PARAMETERS), micro_batch, memory_limit, fast_compile, log, one_world,
+                         slots=slots, swap_every=swap_every)
+
+    def _base_for(self, micro, local_n):
+        from wbc_jax.sim import plant_for_worlds
+
+        base = _base(self.d)
+        # a warp plant's contact pool is shared by the worlds of one vmapped call
+        return dict(base, plant=plant_for_worlds(base["plant"], min(micro, local_n)))
+
+    def rollout_inputs(self, slots, local_n):
+        import jax
+
+        from experiments.sweep_loop import rollout_kwargs
+
+        base = self._base_for(slots, local_n)
+        seed = self.d["seed"]
+        return lambda p, i: rollout_kwargs(base, p, jax.random.fold_in(jax.random.PRNGKey(seed), i))
 
     def rollout_fn(self, micro, local_n):
         import jax
 
         from experiments.sweep_loop import rollout_metrics
-        from wbc_jax.sim import plant_for_worlds
 
-        base = _base(self.d)
-        # a warp plant's contact pool is shared by the worlds of one vmapped call
-        base = dict(base, plant=plant_for_worlds(base["plant"], min(micro, local_n)))
+        base = self._base_for(micro, local_n)
         seed = self.d["seed"]
         return lambda p, i: rollout_metrics(base, p, jax.random.fold_in(jax.random.PRNGKey(seed), i))
 
 
 def run_sweep(design="default", size=None, out="results/sweep", *, duration=None, robot=None, chunk=None,
               micro_batch=None, memory_limit=None, devices=None, fast_compile=False, plots=True, fail_after=None,
-              baseline_rollouts=0, cpu_rollouts=0, quiet=False, pause_after_chunk=0.0) -> dict:
-    """Run (or resume) a sweep; returns the summary (also written to ``out/summary.json``)."""
+              baseline_rollouts=0, cpu_rollouts=0, quiet=False, pause_after_chunk=0.0, slots=None,
+              swap_every=1) -> dict:
+    """Run (or resume) a sweep; returns the summary (also written to ``out/summary.json``).
+    ``slots``: recycled rollout slots per device (:class:`wbc_jax.sim.sweep.ChunkRunner`)
+    instead of micro-batches; the results do not depend on it."""
     raw = load_design(design)
     d = normalize_design(raw, size=size, duration=duration, robot=robot)
     table = expand_design(d)
     raw = dict(raw, size=d["size"], duration=d["duration"], robot=d["robot"])
     check_knee_bend(d)
+    for name, v, lo in (("slots", slots, 1), ("swap_every", swap_every, 1)):
+        if v is not None and (isinstance(v, bool) or int(v) != v or v < lo):
+            raise _errors().DesignError(f"{name} must be an integer >= {lo}, got {v!r}")
+    if slots is not None and micro_batch is not None:
+        raise _errors().DesignError("give --slots or --micro-batch, not both (the slots take the micro-batch's place)")
     if d.get("plant_impl", "jax") == "warp":
         from wbc_jax.sim import warp_unavailable
 
@@ -353,7 +379,8 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     if d["dtype"] == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
     log = (lambda *a, **k: None) if quiet else (lambda *a, **k: print(*a, **k, flush=True))  # noqa: E731
-    done = run_chunks(d, table, out, lambda devs: Runner(d, devs, micro_batch, memory_limit, fast_compile, log),
+    done = run_chunks(d, table, out, lambda devs: Runner(d, devs, micro_batch, memory_limit, fast_compile, log, slots,
+                                                                 swap_every),
                       chunk=chunk, devices=devices, log=log, quiet=quiet, fail_after=fail_after,
                       pause_after_chunk=pause_after_chunk)
     if done is None:  # not process 0
@@ -606,6 +633,12 @@ def main(argv=None, prog=None):
     ap.add_argument("--chunk", type=int, default=None, help="rollouts per stored chunk (default: auto)")
     ap.add_argument("--micro-batch", type=int, default=None,
                     help="rollouts per vmap on a device (default: 8 on the CPU, the whole shard otherwise)")
+    ap.add_argument("--slots", type=int, default=None,
+                    help="recycled rollout slots per device instead of micro-batches: a slot whose rollout ended "
+                         "(its duration, or its fall with --stop-at-fall) takes the chunk's next rollout; the "
+                         "results are the same (default: off)")
+    ap.add_argument("--swap-every", type=int, default=1,
+                    help="with --slots: control periods between slot swaps (default 1)")
     ap.add_argument("--memory-limit", type=float, default=None, help="bytes per device (default: the device's)")
     ap.add_argument("--devices", type=int, default=None, help="use the first K local devices (default: all)")
     ap.add_argument("--fast-compile", action="store_true", help="CPU: XLA backend optimization level 0")
@@ -644,7 +677,7 @@ def main(argv=None, prog=None):
                          micro_batch=args.micro_batch, memory_limit=args.memory_limit, devices=devs,
                          fast_compile=args.fast_compile, plots=not args.no_plots, fail_after=args.fail_after,
                          baseline_rollouts=args.baseline_rollouts, cpu_rollouts=args.cpu_rollouts,
-                         pause_after_chunk=args.pause_after_chunk)
+                         pause_after_chunk=args.pause_after_chunk, slots=args.slots, swap_every=args.swap_every)
     except _errors().WbcError as e:
         raise SystemExit(f"error: {e}") from e
 

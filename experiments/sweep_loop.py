@@ -470,6 +470,14 @@ def rollout_inputs(base: dict, p: dict, key):
     return args, kwargs, reducer
 
 
+def rollout_kwargs(base: dict, p: dict, key) -> dict:
+    """Traced: the keyword arguments of ``rollout`` (the reducer included) for one parameter row
+    (what :func:`wbc_jax.sim.recycle.recycled_rollouts` takes)."""
+    args, kwargs, reducer = rollout_inputs(base, p, key)
+    names = ("robot", "plant", "params", "cfg", "qpos0", "key")
+    return dict(zip(names, args), **kwargs, reducer=reducer)
+
+
 def rollout_metrics(base: dict, p: dict, key):
     """Traced: the metrics (dict of scalars, :data:`METRICS`) of one rollout."""
     from wbc_jax.sim import rollout

@@ -49,10 +49,11 @@ def _design():
 
 @pytest.fixture(scope="module")
 def ref(tmp_path_factory):
-    """The uninterrupted reference sweep (4 devices: a chunk of 8 is 2 rollouts per device)."""
+    """The uninterrupted reference sweep (4 devices: a chunk of 8 is 2 rollouts per device, run
+    through one recycled slot, which takes the second rollout when the first has ended)."""
     assert len(jax.local_devices()) == 4, "tests/conftest.py forces 4 host devices"
     out = tmp_path_factory.mktemp("sweep") / "ref"
-    summary = sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
+    summary = sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, slots=1, fast_compile=True, quiet=True)
     assert json.loads((out / "manifest.json").read_text())["runs"][0]["n_devices"] == 4
     with np.load(out / "results.npz") as z:
         cols = {k: z[k] for k in z.files}
@@ -221,6 +222,17 @@ def test_bad_designs_are_refused(design, size, error, match, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(slots=0), "slots must be an integer >= 1"), (dict(slots=2.5), "slots must be an integer"),
+    (dict(slots=1, swap_every=0), "swap_every must be an integer >= 1"),
+    (dict(slots=2, micro_batch=2), "not both"),
+])
+def test_bad_slots_are_refused_before_anything_is_written(kwargs, match, tmp_path):
+    with pytest.raises(DesignError, match=match):
+        sweep.run_sweep(_design(), SIZE, tmp_path / "out", quiet=True, **kwargs)
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.fixture(scope="module")
 def logs_fn():
     """The full-log rollout of a parameter row of the reference design (jitted once)."""
@@ -368,13 +380,13 @@ def test_push_moves_the_base(ref, logs_fn):
 def test_resume_after_an_injected_failure(ref, tmp_path):
     out = tmp_path / "resumed"
     with pytest.raises(sweep.InjectedFailure):
-        sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True,
+        sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, slots=1, fast_compile=True, quiet=True,
                     fail_after=1)
     man = json.loads((out / "manifest.json").read_text())
     assert man["runs"][0]["chunks_computed"] == [0] and not (out / "chunks" / "chunk_000001.json").exists()
     first = (out / "chunks" / "chunk_000000.npz").stat().st_mtime_ns
-    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
-    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)  # complete
+    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, slots=1, fast_compile=True, quiet=True)
+    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, slots=1, fast_compile=True, quiet=True)  # complete
     man = json.loads((out / "manifest.json").read_text())
     assert [r["chunks_computed"] for r in man["runs"]] == [[0], [1], []]
     assert [man["chunks"][str(i)]["run"] for i in range(2)] == [0, 1]
@@ -392,7 +404,7 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     assert "--xla_force_host_platform_device_count=4" in env["XLA_FLAGS"]
     cmd = [sys.executable, "-m", "experiments.sweep", "--design", str(design), "--size", str(SIZE), "--out",
-           str(out), "--chunk", str(CHUNK), "--micro-batch", "1", "--fast-compile", "--pause-after-chunk", "30"]
+           str(out), "--chunk", str(CHUNK), "--slots", "1", "--fast-compile", "--pause-after-chunk", "30"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     rec = out / "chunks" / "chunk_000000.json"
 
@@ -411,7 +423,7 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert man["runs"][0]["n_devices"] == 4 and man["runs"][0]["chunks_computed"] == [0]
     assert not (out / "chunks" / "chunk_000001.json").exists()
-    sweep.run_sweep(str(design), SIZE, out, chunk=CHUNK, micro_batch=1, fast_compile=True, quiet=True)
+    sweep.run_sweep(str(design), SIZE, out, chunk=CHUNK, slots=1, fast_compile=True, quiet=True)
     man = json.loads((out / "manifest.json").read_text())
     assert [r["chunks_computed"] for r in man["runs"]] == [[0], [1]]
     assert man["runs"][1]["n_devices"] == 4
@@ -419,9 +431,10 @@ def test_killed_sharded_sweep_resumes(ref, tmp_path):
 
 
 def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
-    """A micro-batch whose compiled program needs more than 80 % of the memory limit is halved
-    before it runs. The memory of micro-batch 2 is reported without compiling it (twice that of
-    micro-batch 1, the compiled reference's, from XLA's memory analysis): its compilation would
+    """A slot count (the micro-batch of a recycled sweep) whose compiled program needs more than
+    80 % of the memory limit is halved before it runs. The memory of 2 slots is reported
+    without compiling it (twice that of 1 slot, the compiled reference's, from XLA's memory
+    analysis): its compilation would
     take minutes on a CPU, and what is tested is the runner's decision."""
     man = json.loads((ref[0] / "manifest.json").read_text())
     need_1 = man["runs"][0]["memory_bytes_per_device"][f"1x{CHUNK // 4}"]
@@ -438,12 +451,13 @@ def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
 
     monkeypatch.setattr(sweep.Runner, "compiled", compiled)
     out = tmp_path / "split"
-    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, micro_batch=2, memory_limit=need_1 / 0.8 * 1.001,
+    sweep.run_sweep(_design(), SIZE, out, chunk=CHUNK, slots=2, memory_limit=need_1 / 0.8 * 1.001,
                 fast_compile=True, quiet=True)
     run = json.loads((out / "manifest.json").read_text())["runs"][0]
     assert asked[:2] == [2, 1] and set(asked) == {1, 2}
     assert run["splits"] and run["splits"][0]["micro"] == 2 and run["splits"][0]["bytes"] == 2 * need_1
-    assert json.loads((out / "chunks" / "chunk_000000.json").read_text())["micro_batch"] == 1
+    rec = json.loads((out / "chunks" / "chunk_000000.json").read_text())
+    assert rec["micro_batch"] == 1 and rec["recycled_slots"] == 1
     _same(_results(out), ref[2])
 
 
@@ -489,7 +503,7 @@ def test_sweep_notebook_reads_the_reference_sweep(ref, tmp_path, monkeypatch):
     # `wbc-jax sweep` with the reference's design on the finished folder: it resumes, computes nothing
     (tmp_path / "design.json").write_text(json.dumps(_design()))
     assert cli.main(["sweep", "--design", str(tmp_path / "design.json"), "--size", str(SIZE), "--chunk", str(CHUNK),
-                     "--micro-batch", "1", "--fast-compile", "--no-plots", "--out", str(tmp_path / "sweep")]) == 0
+                     "--slots", "1", "--fast-compile", "--no-plots", "--out", str(tmp_path / "sweep")]) == 0
     runs = json.loads((tmp_path / "sweep" / "manifest.json").read_text())["runs"]
     assert len(runs) == 2 and runs[-1]["chunks_computed"] == []
     _same(_results(tmp_path / "sweep"), ref[2])

@@ -178,3 +178,47 @@ def test_mujoco_c_baseline_stops_at_the_fall(runs):
     assert h0 - 0.15 < out["rollouts"][fall]["final_base_height"] < h0 - 0.1
     assert out["simulated_robot_seconds"] == pytest.approx(sum(sims))
     assert out["robot_seconds_per_wall_second"] == pytest.approx(sum(sims) / out["wall_s"])
+
+
+# the recycled queue: the two rollouts above, five times in this order, through two slots (slot
+# swaps at a fall and at the duration, a slot left idle at the end of the queue)
+QUEUE = (0, 1, 1, 0, 0)  # rows of the design: 0 pushed (falls), 1 not pushed (stands)
+
+
+@pytest.fixture(scope="module")
+def recycled(runs):
+    from wbc_jax.sim import FAST_COMPILE_OPTIONS
+    from wbc_jax.sim.recycle import recycled_rollouts
+    from experiments.sweep_loop import rollout_kwargs
+
+    base, seed = runs["base"], runs["d"]["seed"]
+    rows = jnp.asarray(QUEUE)
+    P = jax.tree_util.tree_map(lambda x: x[rows], runs["P"])
+
+    def queue(P, idx):
+        make = lambda p, i: rollout_kwargs(base, p, jax.random.fold_in(jax.random.PRNGKey(seed), i))  # noqa: E731
+        return recycled_rollouts(make, P, idx, slots=2)
+
+    f = jax.jit(queue).lower(P, rows).compile(compiler_options=FAST_COMPILE_OPTIONS)
+    return jax.tree_util.tree_map(np.asarray, f(P, rows))
+
+
+def test_recycled_slots_give_each_rollout_its_own_result(runs, recycled):
+    """Every rollout of the queue has the metrics of the same rollout run alone in the batch
+    with the stop (same outcome, the same fall time, the other metrics to 1e-9)."""
+    met = runs["metrics"]
+    for q, r in enumerate(QUEUE):
+        assert recycled["fell"][q] == met["fell"][r] and recycled["success"][q] == met["success"][r]
+        np.testing.assert_array_equal(recycled["fall_time_s"][q], met["fall_time_s"][r])
+        for k in METRICS:
+            np.testing.assert_allclose(recycled[k][q], met[k][r], rtol=1e-9, atol=1e-12, err_msg=f"{k} of {q}")
+    assert recycled["fell"].tolist() == [True, False, False, True, True]
+
+
+def test_recycled_rollouts_refuse_bad_arguments():
+    from wbc_jax.sim.recycle import recycled_rollouts
+
+    with pytest.raises(ValueError, match="slots and swap_every must be >= 1"):
+        recycled_rollouts(None, {}, jnp.zeros(3, jnp.int32), slots=0)
+    with pytest.raises(ValueError, match="no rollout to run"):
+        recycled_rollouts(None, {}, jnp.zeros(0, jnp.int32), slots=2)

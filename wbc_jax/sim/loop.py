@@ -22,6 +22,7 @@ pass once.
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,6 +109,36 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     """
     if with_logs and reducer is None:
         raise ValueError("rollout: with_logs returns a reducer's result beside the logs: give a reducer")
+    prog = rollout_program(robot, plant, params, cfg, qpos0, key, actuation, sole_centres, arm_points,
+                           reducer=reducer, disturbance=disturbance, ft_bias=ft_bias, with_logs=with_logs)
+    carry, logs = jax.lax.scan(prog.step, prog.init, jnp.arange(prog.n_iters))
+    logs = jax.tree_util.tree_map(lambda x: x[1:], logs)
+    if reducer is not None:
+        return (prog.result(carry), logs) if with_logs else prog.result(carry)
+    return logs
+
+
+class RolloutProgram(NamedTuple):
+    """One rollout as the pieces of its ``lax.scan`` (what :func:`rollout` runs, and what
+    :func:`wbc_jax.sim.recycle.recycled_rollouts` steps one control period at a time):
+    ``carry = init``, then ``carry, log = step(carry, i)`` for ``i = 0 .. n_iters - 1``
+    (iteration ``i`` runs the plant of control period ``i - 1`` and the controller of period
+    ``i``; iteration 0 only evaluates the initial state, and its log row is not part of the
+    rollout's), and with a reducer ``result(carry)`` is ``finalize`` of the reduction."""
+
+    init: object
+    step: Callable
+    n_iters: int
+    acc: Callable  # carry -> the reducer's running reduction
+    with_acc: Callable  # (carry, acc) -> carry with that reduction
+    result: Callable
+
+
+def rollout_program(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos0, key,
+                    actuation=ideal_actuation, sole_centres=None, arm_points=None, *, reducer=None, disturbance=None,
+                    ft_bias=None, with_logs=False) -> RolloutProgram:
+    """The :class:`RolloutProgram` of :func:`rollout` with the same arguments (traced: call it
+    inside the function that is compiled)."""
     if not hasattr(actuation, "command"):
         actuation = IdealActuation(actuation)
     sampled = bool(getattr(actuation, "uses_sample_state", False))
@@ -224,11 +255,9 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
     _, command0, pending0 = jax.tree_util.tree_map(
         lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(controller_period, d0, ctl0, pre0, 0))
     init = (d0, command0, ctl0, pre0, acc0, pending0)
-    carry, logs = jax.lax.scan(step, init, jnp.arange(cfg.n_control + 1))
-    logs = jax.tree_util.tree_map(lambda x: x[1:], logs)
-    if reducer is not None:
-        return (reducer.finalize(carry[4]), logs) if with_logs else reducer.finalize(carry[4])
-    return logs
+    return RolloutProgram(init=init, step=step, n_iters=cfg.n_control + 1, acc=lambda c: c[4],
+                          with_acc=lambda c, a: c[:4] + (a,) + c[5:],
+                          result=lambda c: reducer.finalize(c[4]) if reducer is not None else None)
 
 
 def _controller_config(cfg: ControllerConfig) -> ControllerConfig:

@@ -404,10 +404,17 @@ class ChunkRunner(abc.ABC):
     ``fn(p, i)``, the traced metrics (dict of scalars) of one rollout from its parameter row
     ``p`` (dict of scalars) and its index ``i`` in the design; ``parameters`` names the
     design table's parameter columns. ``one_world``: one rollout per ``vmap`` (plants that
-    cannot batch on this platform)."""
+    cannot batch on this platform).
+
+    With ``slots`` (an int), the rows of a device run through that many recycled rollout
+    slots (:func:`wbc_jax.sim.recycle.recycled_rollouts`: a slot whose rollout has ended takes
+    the next row at once) instead of micro-batches; the subclass then also provides
+    :meth:`rollout_inputs`: ``rollout_inputs(slots, local_n)`` -> ``make(p, i)``, the keyword
+    arguments of :func:`wbc_jax.sim.rollout` (a reducer included) of one rollout. The slot
+    count takes the micro-batch's place everywhere (memory sizing, splitting, records)."""
 
     def __init__(self, d, devices, parameters, micro_batch=None, memory_limit=None, fast_compile=False, log=print,
-                 one_world=False):
+                 one_world=False, slots=None, swap_every=1):
         from jax.sharding import Mesh
 
         self.d, self.devices = d, list(devices)
@@ -423,14 +430,33 @@ class ChunkRunner(abc.ABC):
         self.splits = []
         self.memory = {}
         self.one_world = bool(one_world)
+        if slots is not None and micro_batch is not None:
+            raise DesignError("give the rollout slots or the micro-batch, not both (slots take its place)")
+        if slots is not None and (int(slots) != slots or slots < 1):
+            raise DesignError(f"slots must be an integer >= 1, got {slots!r}")
+        if int(swap_every) != swap_every or swap_every < 1:
+            raise DesignError(f"swap_every must be an integer >= 1, got {swap_every!r}")
+        self.recycle = slots is not None
+        if self.recycle:
+            self.micro = int(slots)
+        self.swap_every = int(swap_every)
 
     @abc.abstractmethod
     def rollout_fn(self, micro, local_n):
         """``fn(p, i)``: the traced metrics of one rollout (see the class doc)."""
 
+    def rollout_inputs(self, slots, local_n):
+        """``make(p, i)``: the :func:`wbc_jax.sim.rollout` arguments of one rollout (with ``slots``)."""
+        raise NotImplementedError(f"{type(self).__name__} has no rollout_inputs: it cannot recycle rollout slots")
+
     def _local_fn(self, micro, local_n):
         import jax
 
+        if self.recycle:
+            from wbc_jax.sim.recycle import recycled_rollouts
+
+            make = self.rollout_inputs(micro, local_n)
+            return lambda P, idx: recycled_rollouts(make, P, idx, slots=micro, swap_every=self.swap_every)
         fn = self.rollout_fn(micro, local_n)
 
         def one(a):
@@ -450,7 +476,7 @@ class ChunkRunner(abc.ABC):
         from jax.sharding import NamedSharding, PartitionSpec as PS
 
         key = ("fn", type(self).__qualname__, design_hash(self.d), tuple(str(x) for x in self.devices), micro, local_n,
-               self.fast_compile)
+               self.fast_compile, self.recycle, self.swap_every)
         if key in _CACHE:
             return _CACHE[key]
 
@@ -476,17 +502,24 @@ class ChunkRunner(abc.ABC):
         except Exception:  # noqa: BLE001 - a backend without memory analysis
             pass
         self.memory[(micro, local_n)] = mem
-        self.log(f"compiled {n} rollouts ({self.n_dev} device(s) x {local_n}, micro-batch {micro}) in {dt_c:.1f} s; "
+        unit = f"{micro} recycled slot(s)" if self.recycle else f"micro-batch {micro}"
+        self.log(f"compiled {n} rollouts ({self.n_dev} device(s) x {local_n}, {unit}) in {dt_c:.1f} s; "
                  f"memory per device {mem / 2 ** 20 if mem else float('nan'):.1f} MiB of "
                  f"{self.memory_limit / 2 ** 20:.0f} MiB")
         _CACHE[key] = (c, sh, mem)
         return _CACHE[key]
 
+    def _rows_per_device(self, rows, micro):
+        """Rows a device runs (padded to whole micro-batches, unless the slots are recycled)."""
+        local_n = math.ceil(rows / self.n_dev)
+        return local_n if self.recycle else math.ceil(local_n / micro) * micro
+
     def _plan(self, rows):
         local_n = math.ceil(rows / self.n_dev)
         micro = self.micro or (1 if self.one_world else 8 if self.platform == "cpu" else local_n)
         micro = max(1, min(micro, local_n))
-        local_n = math.ceil(local_n / micro) * micro
+        if not self.recycle:
+            local_n = math.ceil(local_n / micro) * micro
         return micro, local_n
 
     def run_chunk(self, table, lo, hi):
@@ -502,7 +535,7 @@ class ChunkRunner(abc.ABC):
                 self.log(f"micro-batch {micro} needs {mem / 2 ** 20:.1f} MiB per device > 80 % of "
                          f"{self.memory_limit / 2 ** 20:.1f} MiB: splitting")
                 micro = max(1, micro // 2)
-                local_n = math.ceil(math.ceil(rows / self.n_dev) / micro) * micro
+                local_n = self._rows_per_device(rows, micro)
                 self.micro = micro
                 continue
             n = local_n * self.n_dev
@@ -520,12 +553,15 @@ class ChunkRunner(abc.ABC):
                     self.splits.append(dict(micro=micro, error=msg[:200]))
                     self.log(f"out of memory at micro-batch {micro}: splitting")
                     micro //= 2
-                    local_n = math.ceil(math.ceil(rows / self.n_dev) / micro) * micro
+                    local_n = self._rows_per_device(rows, micro)
                     self.micro = micro
                     continue
                 raise
             res = {k: np.asarray(v)[:rows] for k, v in out.items()}
-            return res, run_s, dict(micro_batch=micro, rows_per_device=local_n, padded=n - rows)
+            info = dict(micro_batch=micro, rows_per_device=local_n, padded=n - rows)
+            if self.recycle:
+                info.update(recycled_slots=micro, swap_every=self.swap_every)
+            return res, run_s, info
 
 
 def progress_bar(done, total, rollouts, rate, eta, width=30):
