@@ -503,6 +503,43 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
     return summary
 
 
+COMPARED_METRICS = ("com_rms_error_m", "min_cop_margin_m", "max_friction_cone_violation_N", "min_normal_force_N",
+                    "torque_tracking_rms_Nm", "posture_rms_error_rad", "joint_limit_s", "tsid_ok_fraction")
+
+
+def compare_sweeps(a, b, control_dt=0.01) -> dict:
+    """How the results of two finished sweep folders of the same design differ, rollout by
+    rollout (the same rollouts run another way, e.g. with and without recycled slots): rows
+    whose outcome (``fell``, ``success``) differs, the largest difference of the fall times, how
+    many of them exceed one control period, and the largest relative difference of each metric
+    of :data:`COMPARED_METRICS` over the rollouts that stood in both."""
+    ca, cb = (_results_of(f) for f in (a, b))
+    if not np.array_equal(ca["index"], cb["index"]):
+        raise _errors().ResultsFolderError(f"{a} and {b} hold other rollouts: not the same sweep")
+    fell_a, fell_b = (np.asarray(c["fell"], bool) for c in (ca, cb))
+    same = (fell_a == fell_b) & (np.asarray(ca["success"], bool) == np.asarray(cb["success"], bool))
+    both = fell_a & fell_b
+    dt_fall = np.abs(ca["fall_time_s"][both].astype(float) - cb["fall_time_s"][both].astype(float))
+    stood = ~fell_a & ~fell_b
+    rel = {}
+    for k in COMPARED_METRICS:
+        x, y = ca[k][stood].astype(float), cb[k][stood].astype(float)
+        scale = np.maximum(np.maximum(np.abs(x), np.abs(y)), 1e-12)
+        rel[k] = float(np.max(np.abs(x - y) / scale)) if stood.any() else None
+    return dict(n_rollouts=int(len(same)), outcome_differs=int(np.sum(~same)), fell_both=int(both.sum()),
+                stood_both=int(stood.sum()), fall_time_max_diff_s=float(dt_fall.max()) if both.any() else 0.0,
+                fall_time_beyond_one_period=int(np.sum(dt_fall > control_dt * (1 + 1e-6))), control_dt=control_dt,
+                standing_metric_max_rel_diff=rel)
+
+
+def _results_of(folder):
+    path = Path(folder) / "results.npz"
+    if not path.is_file():
+        raise _errors().ResultsFolderError(f"{folder}: no results.npz (not a finished sweep)")
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
 def joint_limit_breakdown(cols, joint_names) -> dict:
     """Which joints the rollouts put on a limit of their range: per joint (and limit side), the
     rollouts whose longest time at a limit was that joint's (``longest``, ``longest_standing``:

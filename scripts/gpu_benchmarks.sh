@@ -3,7 +3,7 @@
 # .whl/ (mujoco, mujoco-mjx and their pure-Python dependencies) into /tmp/site, then runs the steps
 # named in STEPS (default: all, in this order) under one overall time budget, each with its own
 # limit, writing logs and JSON into OUT (default results/gpu) after each step.
-#   STEPS="dyn qp acc ident loopc closed probe study tune" BUDGET=560 OUT=results/gpu bash scripts/gpu_benchmarks.sh
+#   STEPS="dyn qp acc ident loopc closed probe study recycle tune" BUDGET=560 OUT=results/gpu bash scripts/gpu_benchmarks.sh
 # Per-step knobs: QP_S (default 240) QP_ARGS (batches, ablations and warm starts), DYN_S DYN_BATCHES DYN_ARGS (default "--profile 8192 --ablations 8192"; empty skips both),
 # CLOSED_S CLOSED_BATCHES CLOSED_DUR (simulated s, default 2.0) CLOSED_ARGS (e.g. --float32) CLOSED_IMPLS (plant implementations, one run
 # each, default "jax"; e.g. "jax warp", which needs warp-lang in /tmp/site and --float32),
@@ -11,7 +11,8 @@
 # sizes above 32 take about 50 s each at batch 4096), STUDY_S SIZE DUR CHUNK, TUNE_S, DESIGN (probe and study;
 # default "default", e.g. experiments/designs/default_fast_plant.json), STUDY_ARGS (more sweep options of probe and study, e.g.
 # "--plant-impl warp"), BASELINE_N CPU_N (the study's MuJoCo C loop and CPU sweep rollouts, default 2 and 8), PROBE_DESIGNS (several designs probed
-# one after the other, default DESIGN) PROBE_S (limit of each). WARP_TAR (e.g. "/tmp/wparts/part*"): warp-lang for the
+# one after the other, default DESIGN) PROBE_S (limit of each). recycle: the study with the Warp plant and --stop-at-fall, once in chunks of CHUNK (PLAIN_S, with BASELINE_N MuJoCo C rollouts) and once per
+# slot count of SLOTS_LIST (default 2048) in one chunk of SIZE through recycled slots (SLOTS_S, SWAP_EVERY), each compared rollout by rollout (compare_SLOTS.json; all in recycle.tgz). WARP_TAR (e.g. "/tmp/wparts/part*"): warp-lang for the
 # Warp plant (--plant-impl warp), as the parts of an xz-compressed tar of its package.
 set -u
 OUT=${OUT:-results/gpu}; mkdir -p "$OUT"
@@ -48,6 +49,16 @@ closed) for impl in ${CLOSED_IMPLS:-jax}; do sfx=$([ $impl = jax ] && echo "" ||
 probe) for d in ${PROBE_DESIGNS:-${DESIGN:-default}}; do tag=$(basename $d .json)
   step probe_$tag ${PROBE_S:-300} python3 -m experiments.sweep --design $d --size 1024 --duration 1.5 --chunk 1024 --no-plots --robot $R ${STUDY_ARGS:-} --out $OUT/sweep_probe_$tag; done ;;
 study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --chunk ${CHUNK:-2048} --baseline-rollouts ${BASELINE_N:-2} --cpu-rollouts ${CPU_N:-8} --robot $R ${STUDY_ARGS:-} --out $OUT/sweep_study ;;
+recycle) # the study (Warp plant, stop at fall) as before (micro-batches of whole chunks) and through recycled slots
+  WS="--design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --robot $R --plant-impl warp --stop-at-fall --no-plots"
+  # first MuJoCo Warp's kernel compilation (about 60 s, once per machine), so that no timed run pays it
+  step warp_warmup 150 python3 -m experiments.sweep $WS --size 16 --duration 0.05 --chunk 16 --out $OUT/warmup
+  step study_plain ${PLAIN_S:-240} python3 -m experiments.sweep $WS --chunk ${CHUNK:-2048} --baseline-rollouts ${BASELINE_N:-2} --out $OUT/study_plain
+  for s in ${SLOTS_LIST:-2048}; do
+    step study_slots$s ${SLOTS_S:-200} python3 -m experiments.sweep $WS --chunk ${SIZE:-4096} --slots $s --swap-every ${SWAP_EVERY:-1} --out $OUT/study_slots$s
+    python3 -c "import json, sys; from experiments.sweep import compare_sweeps; print(json.dumps(compare_sweeps(sys.argv[1], sys.argv[2]), indent=1))" $OUT/study_plain $OUT/study_slots$s > $OUT/compare_slots$s.json 2>&1; cat $OUT/compare_slots$s.json
+  done
+  (cd $OUT && tar czf recycle.tgz study_*/summary.json study_*/manifest.json study_*/results.npz study_*.log compare_*.json 2>/dev/null; rm -rf study_plain study_slots* warmup) ;;
 tune) step tune ${TUNE_S:-300} python3 -m experiments.tune --robot $R --duration 1.5 --batch 8 --heldout 16 --steps 30 --out $OUT/tune ;;
 esac
 done

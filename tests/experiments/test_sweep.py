@@ -461,6 +461,25 @@ def test_chunk_too_large_for_memory_is_split(ref, tmp_path, monkeypatch):
     _same(_results(out), ref[2])
 
 
+def test_compare_sweeps_rollout_by_rollout(ref, tmp_path):
+    """compare_sweeps of the reference with itself finds nothing; with a copy in which one
+    rollout's outcome and another's metric changed, it finds exactly those."""
+    same = sweep.compare_sweeps(ref[0], ref[0])
+    assert same["outcome_differs"] == 0 and same["n_rollouts"] == SIZE and same["stood_both"] == SIZE
+    assert all(v == 0.0 for v in same["standing_metric_max_rel_diff"].values())
+    cols = dict(ref[2])
+    cols["fell"] = cols["fell"].copy()
+    cols["fell"][3] = True
+    cols["com_rms_error_m"] = cols["com_rms_error_m"] * np.where(np.arange(SIZE) == 5, 1.01, 1.0)
+    (tmp_path / "other").mkdir()
+    np.savez(tmp_path / "other" / "results.npz", **cols)
+    diff = sweep.compare_sweeps(ref[0], tmp_path / "other")
+    assert diff["outcome_differs"] == 1 and diff["stood_both"] == SIZE - 1
+    assert diff["standing_metric_max_rel_diff"]["com_rms_error_m"] == pytest.approx(0.01 / 1.01)
+    with pytest.raises(ResultsFolderError, match="no results.npz"):
+        sweep.compare_sweeps(ref[0], tmp_path)
+
+
 def test_results_folder_of_another_sweep_is_refused(ref, tmp_path):
     out = ref[0]
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}

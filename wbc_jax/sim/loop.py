@@ -93,7 +93,10 @@ def rollout(robot, plant: Plant, params: ControllerParams, cfg: LoopConfig, qpos
       true, the rollout stops simulating: its plant steps start from a parked state
       (:data:`PARK_HEIGHT` above the initial posture, at rest, zero control, no disturbance;
       no contact and no active constraint, so a batched constraint solver, which iterates
-      until its slowest problem has converged, is not held up by it) and ``update`` is no
+      until its slowest problem has converged, is not held up by it), its controller starts
+      every period from its initial state (so that a fallen robot's diverged controller state,
+      non-finite or far outside what the controller was made for, does not hold up the batched
+      iterative parts of the other rows' control steps) and ``update`` is no
       longer applied (e.g. the sweeps' ``MetricsReducer`` with
       ``stop_at_fall``: a fallen robot stops at its fall). ``stops`` may also be a traced
       boolean (a ``vmap``-ed row of them): one compiled rollout then serves rows that stop and
@@ -240,6 +243,8 @@ def rollout_program(robot, plant: Plant, params: ControllerParams, cfg: LoopConf
         d, pre, plant_log = plant_period(d, command, pre, first, halted)
         log = dict(pending, **plant_log)  # period i - 1
         scan_tick(i - 1)  # progress bars (a no-op unless one is active when the loop is traced)
+        if stops:  # a stopped rollout's controller restarts from its initial state every period (see above)
+            ctl = jax.tree_util.tree_map(lambda a, b: jnp.where(halted, a, b), ctl0, ctl)
         ctl, command, pending = controller_period(d, ctl, pre, i)
         if reducer is not None:
             keep = (first | halted) if stops else first

@@ -59,6 +59,15 @@ def _inner_halted(inner, acc):
     return inner.halted(acc) & flag
 
 
+def _select(take, fresh, old):
+    """Per slot (the leading axis): ``fresh`` where ``take``, else ``old``. Leaves without a
+    slot axis (empty arrays of a plant's data, which a batched plant may keep unbatched) are
+    kept as they are."""
+    if old.size == 0 or old.ndim == 0 or old.shape[0] != take.shape[0]:
+        return old
+    return jnp.where(take.reshape((-1,) + (1,) * (old.ndim - 1)), fresh, old)
+
+
 @full_float32_matmuls
 def recycled_rollouts(make, P, idx, *, slots: int, swap_every: int = 1):
     """Traced: the results of ``N`` rollouts (``N = idx.shape[0]``) run through ``slots`` slots.
@@ -132,8 +141,7 @@ def recycled_rollouts(make, P, idx, *, slots: int, swap_every: int = 1):
 
         def refill(c):
             fresh = jax.vmap(init_slot)(*rows(row))
-            return jax.tree_util.tree_map(
-                lambda a, f: jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), f, a), c, fresh)
+            return jax.tree_util.tree_map(lambda a, f: _select(take, f, a), c, fresh)
 
         carry = jax.lax.cond(jnp.any(take), refill, lambda c: c, carry)
         k = jnp.where(take, 0, k)
