@@ -27,7 +27,8 @@ instead of ``--iters`` (same problems): the difference splits the solve into its
 ``--ablate-bounds`` does it again with the torque limits as ``2 n`` dense rows of the
 reduced problem (``reduced_bounds=False``, the solver before bounds were told apart).
 
-``--warm-iters K ...`` times, at the largest batch, what the closed loop pays per control step
+``--warm-iters K ...`` (default: the closed loop's own count, ``ControllerConfig.qp_iters``)
+times, at the largest batch, what the closed loop pays per control step
 once running: the problems of the states one control period (10 ms) later (positions advanced
 by the velocities), each warm-started from the ``--iters`` solution of its state, solved with
 ``K`` iterations; with the solved fraction for each ``K``. The whole warm-started controller
@@ -36,7 +37,8 @@ whose solution the controller uses (solved, or an accurate iterate at the iterat
 
 Printed as a table (microseconds per call and per robot); ``--out`` gets the JSON with the
 device, jax version, dtype, sizes and every number, rewritten after every measurement (a run
-stopped by a time limit keeps what it measured). Solved fraction per batch is reported.
+stopped by a time limit keeps what it measured). Every speed figure has the solved fraction
+of the same problems beside it.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ import jax
 import numpy as np
 
 from wbc_jax._jsonfile import write_report
+from wbc_jax.control.controller import ControllerConfig
+
+LOOP_QP_ITERS = ControllerConfig.qp_iters  # the closed loop's interior-point iterations per control step
 
 
 def _median_time(fn, args, repeats):
@@ -130,10 +135,13 @@ def main(argv=None):
                     help="iteration counts to time the solve with at the largest batch")
     ap.add_argument("--ablate-bounds", action="store_true",
                     help="repeat the iteration ablation with the torque limits as dense rows")
-    ap.add_argument("--warm-iters", type=int, nargs="*", default=[],
-                    help="iteration counts for warm-started solves one control period later, at the largest batch")
+    ap.add_argument("--warm-iters", type=int, nargs="*", default=None,
+                    help="iteration counts for warm-started solves one control period later, at the largest batch "
+                         f"(default: the closed loop's, {LOOP_QP_ITERS}; none: give the option without values)")
     ap.add_argument("--out", default="results/qp_benchmark.json")
     args = ap.parse_args(argv)
+    if args.warm_iters is None:
+        args.warm_iters = [LOOP_QP_ITERS]
     for name in ("ablate_iters", "warm_iters"):
         bad = [k for k in getattr(args, name) if k < 1]
         if bad or args.iters < 1:
@@ -182,8 +190,11 @@ def main(argv=None):
     p1 = jax.jit(build)(s1)
     t_solve1 = _median_time(solve_1, (p1,), args.repeats * 5)
     t_step1 = _median_time(step_1, (s1,), args.repeats * 5)
-    single = dict(solve_us=1e6 * t_solve1, step_us=1e6 * t_step1, status=int(solve_1(p1)[1]))
-    print(f"batch 1 (no vmap): solve {single['solve_us']:.1f} us, whole step {single['step_us']:.1f} us")
+    status1 = int(solve_1(p1)[1])
+    single = dict(solve_us=1e6 * t_solve1, step_us=1e6 * t_step1, status=status1,
+                  solved_fraction=float(status1 == QP.SOLVED))
+    print(f"batch 1 (no vmap): solve {single['solve_us']:.1f} us, whole step {single['step_us']:.1f} us, "
+          f"{QP.STATUS_NAMES[status1]}")
     report()
     print(f"{'batch':>6} {'solve us/call':>14} {'solve us/robot':>15} {'step us/call':>13} {'step us/robot':>14} "
           f"{'solved':>7}")
@@ -210,16 +221,18 @@ def main(argv=None):
         for bounds in (True, False) if args.ablate_bounds else (True,):
             part = []
             for k in sorted(set(args.ablate_iters) | {args.iters}):
-                solve_k = jax.jit(jax.vmap(lambda q, k=k, b=bounds: solve_with(q, k, bounds=b).x))
+                solve_k = jax.jit(jax.vmap(lambda q, k=k, b=bounds: solve_with(q, k, bounds=b).status))
                 part.append(dict(batch=B, iters=k, reduced_bounds=bounds,
-                                 solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats)))
+                                 solve_us_per_call=1e6 * _median_time(solve_k, (p,), args.repeats),
+                                 solved_fraction=float(np.mean(np.asarray(solve_k(p)) == QP.SOLVED))))
                 ablation.append(part[-1])
                 report()
             if len(part) > 1:
                 (k0, t0), (k1, t1) = [(a["iters"], a["solve_us_per_call"]) for a in (part[0], part[-1])]
                 per_iter = (t1 - t0) / (k1 - k0)
                 print(f"batch {B}, torque limits {'as bounds' if bounds else 'as dense rows'}: "
-                      + ", ".join(f"{a['iters']} iterations {a['solve_us_per_call']:.1f} us" for a in part)
+                      + ", ".join(f"{a['iters']} iterations {a['solve_us_per_call']:.1f} us "
+                                  f"(solved {a['solved_fraction']:.3f})" for a in part)
                       + f"; per iteration {per_iter:.1f} us per call ({per_iter / B:.4f} us per robot), "
                       f"fixed part {t0 - k0 * per_iter:.1f} us per call")
     if args.warm_iters:

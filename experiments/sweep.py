@@ -142,7 +142,7 @@ DEFAULT_DESIGN = {
 
 DESIGN_KEYS = {"name", "experiment", "actuation", "duration", "settle", "dtype", "seed", "kind", "size", "parameters",
                "fixed", "true_motor_seed", "true_motor_spread", "robot", "plots", "solver_iterations",
-               "solver_ls_iterations", "plant_contacts", "knee_bend", "plant_impl", "stop_at_fall"}
+               "solver_ls_iterations", "plant_contacts", "knee_bend", "plant_impl", "stop_at_fall", "controller"}
 
 
 def _errors():
@@ -224,6 +224,15 @@ def normalize_design(design: dict, size=None, duration=None, robot=None) -> dict
             raise E.DesignError(f"plant_impl {impl!r} runs in float32 (MuJoCo Warp has no float64); "
                                 f"the design's dtype is {d['dtype']!r}")
         d["plant_impl"] = impl
+    ctrl = design.get("controller", "analytic")
+    if ctrl not in ("analytic", "qp"):
+        raise E.DesignError(f"controller {ctrl!r}: 'analytic' (eq. 16 + the prioritized TSID) or 'qp' (the "
+                            "inequality-constrained QP-TSID)")
+    if ctrl != "analytic":  # (absent for "analytic": the designs written before it keep their hash)
+        if d["experiment"] != "double_support":
+            raise E.DesignError(f"controller {ctrl!r} is for double_support; {d['experiment']} runs the analytic "
+                                "controller")
+        d["controller"] = ctrl
     stop = design.get("stop_at_fall", False)
     if not isinstance(stop, bool):
         raise E.DesignError(f"stop_at_fall {stop!r}: true or false")
@@ -297,7 +306,7 @@ def _base(d):
                     settle=d["settle"], solver_iterations=d["solver_iterations"],
                     solver_ls_iterations=d["solver_ls_iterations"], plant_contacts=d.get("plant_contacts", "all"),
                     knee_bend=d.get("knee_bend", 0.0), plant_impl=d.get("plant_impl", "jax"),
-                    stop_at_fall=d.get("stop_at_fall", False))
+                    stop_at_fall=d.get("stop_at_fall", False), controller=d.get("controller", "analytic"))
     key = ("base", spec)
     if key not in _CACHE:
         _CACHE[key] = make_base(spec)
@@ -405,7 +414,7 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     return summary
 
 
-SHOWN = ("n_rollouts", "success_rate", "fell_rate", "joint_limit_rate", "joint_limits", "plant_diverged_rollouts",
+SHOWN = ("n_rollouts", "controller", "qp_solved_fraction", "success_rate", "fell_rate", "joint_limit_rate", "joint_limits", "plant_diverged_rollouts",
          "rollouts_per_second", "stop_at_fall", "simulated_robot_seconds", "robot_seconds_per_wall_second", "run_s",
          "compile_s", "wall_s_last_run", "device", "n_devices", "jax", "dtype", "cpu_sweep", "speedup_vs_cpu_sweep", "mujoco_loop_baseline", "speedup_vs_mujoco_loop")
 
@@ -486,6 +495,7 @@ def consolidate(store: Store, man: dict, plots=True) -> dict:
         plant_overflow_rollouts=int(np.sum(cols["plant_overflow"])) if "plant_overflow" in cols else 0,
         plant_diverged_rollouts=int(np.sum(cols["plant_diverged"])) if "plant_diverged" in cols else 0,
         rollouts_per_second=d["size"] / run_s, stop_at_fall=bool(d.get("stop_at_fall", False)),
+        controller=d.get("controller", "analytic"), qp_solved_fraction=qp_solved_overall(d, cols),
         simulated_robot_seconds=simulated, robot_seconds_per_wall_second=simulated / run_s, run_s=run_s,
         duration_s=d["duration"], device=recs[-1]["device"], n_devices=recs[-1]["n_devices"],
         jax=last.get("jax"), platform=last.get("platform"), dtype=d["dtype"], chunk_size=store.chunk_size,
@@ -569,6 +579,17 @@ def joint_limit_breakdown(cols, joint_names) -> dict:
                 standing_rollouts=int(standing.sum()),
                 standing_with_a_joint_at_a_limit=int(np.sum(standing & (jl > 0))),
                 standing_mean_joint_limit_s=float(jl[standing].mean()) if standing.any() else None)
+
+
+def qp_solved_overall(d, cols):
+    """The fraction of all the sweep's control steps whose QP reached the solver's tolerance
+    (each rollout's ``qp_solved_fraction`` weighted by its simulated time); ``None`` without
+    the QP controller."""
+    if "qp_solved_fraction" not in cols or d.get("controller", "analytic") != "qp":
+        return None
+    w = simulated_seconds(d, cols)
+    f = np.asarray(cols["qp_solved_fraction"], float)
+    return float(np.sum(w * f) / np.sum(w)) if np.sum(w) > 0 else None
 
 
 def simulated_seconds(d, cols):

@@ -38,6 +38,7 @@ from wbc_jax.sim.sweep import Parameter
 from experiments.double_support import JOINT_LIMIT_TOL, joint_ranges
 from wbc_jax.control import MomentumGains
 from wbc_jax.control.controller import POSTURE_KP
+from wbc_jax.control.qp import SOLVED as QP_SOLVED
 
 
 PARAMETERS = {
@@ -110,6 +111,8 @@ METRICS = {
     "estimator_error_rms_Nm": "(motor) RMS of the F/T-based joint-torque estimate minus the true joint torque at the "
                               "readings, over the evaluation window (NaN under ideal actuation)",
     "tsid_ok_fraction": "fraction of control steps whose TSID succeeded",
+    "qp_solved_fraction": "(QP controller) fraction of control steps whose QP reached the solver's tolerance "
+                          "(status solved; NaN under the analytic controller)",
     "posture_rms_error_rad": "RMS of the joint positions minus the posture reference over the joints and the "
                              "evaluation window",
     "max_posture_error_rad": "largest |q - q_des| of any joint over the evaluation window",
@@ -149,6 +152,7 @@ class BaseSpec:
     knee_bend: float = 0.0  # rad: start and hold the crouched posture of double_support.bent_knee_posture
     plant_impl: str = "jax"  # MJX implementation of the plant (wbc_jax.sim.PLANT_IMPLS)
     stop_at_fall: bool = False  # a rollout stops simulating (plant parked, metrics frozen) once it has fallen
+    controller: str = "analytic"  # or "qp" (wbc_jax.control.ControllerKind)
 
 
 def _cast_tree(tree, dtype):
@@ -168,15 +172,16 @@ def make_base(spec: BaseSpec) -> dict:
     if spec.experiment == "double_support":
         from experiments.double_support import setup
 
-        e = setup(spec.robot, duration=spec.duration, dtype=dtype, knee_bend=spec.knee_bend)
+        e = setup(spec.robot, duration=spec.duration, dtype=dtype, knee_bend=spec.knee_bend,
+                  controller=spec.controller)
         e["arm_points"] = None
     elif spec.experiment == "four_contacts":
         from experiments.four_contacts import setup
 
-        if spec.knee_bend:
+        if spec.knee_bend or spec.controller != "analytic":
             from wbc_jax.errors import DesignError
 
-            raise DesignError("knee_bend is for double_support")
+            raise DesignError("knee_bend and the QP controller are for double_support")
         e = setup(spec.robot, duration=spec.duration, dtype=dtype)
         e["robot"] = e["robot"].astype(dtype)
     else:
@@ -369,7 +374,7 @@ class MetricsReducer:
         inf = jnp.asarray(jnp.inf, self.dtype)
         return dict(k=jnp.zeros((), jnp.int32), h0=z, fall_time=jnp.asarray(jnp.nan, self.dtype),
                     com_sq=jnp.zeros(3, self.dtype), n_win=z, margin=jnp.full(2, inf), cone=-inf, fn_min=inf,
-                    sat=z, trk_sq=z, est_sq=z, tsid=z, arm_first=jnp.full(2, inf), arm_err=-inf, post_sq=z,
+                    sat=z, trk_sq=z, est_sq=z, tsid=z, qp_solved=z, qp_steps=z, arm_first=jnp.full(2, inf), arm_err=-inf, post_sq=z,
                     post_max=z, at_limit=z, overflow=jnp.zeros((), bool), diverged=jnp.zeros((), bool),
                     limit_t=jnp.zeros((2, self.n_joints), self.dtype), first_joint=jnp.asarray(-1, jnp.int32),
                     first_time=jnp.asarray(jnp.nan, self.dtype))
@@ -407,6 +412,9 @@ class MetricsReducer:
                    cone=jnp.maximum(a["cone"], jnp.max(ft - self.mu * fn)), fn_min=jnp.minimum(a["fn_min"], fn.min()),
                    sat=a["sat"] + sat.astype(self.dtype) * cfg.control_dt, trk_sq=a["trk_sq"] + wf * trk,
                    est_sq=a["est_sq"] + wf * est, tsid=a["tsid"] + log["tsid_ok"].astype(self.dtype),
+                   qp_solved=a["qp_solved"] + (jnp.asarray(log["qp_status"] == QP_SOLVED, self.dtype)
+                                               if log.get("qp_status") is not None else 0.0),
+                   qp_steps=a["qp_steps"] + (1.0 if log.get("qp_status") is not None else 0.0),
                    post_sq=a["post_sq"] + wf * jnp.mean(dq ** 2),
                    post_max=jnp.maximum(a["post_max"], jnp.where(win, jnp.max(jnp.abs(dq)), 0.0)),
                    at_limit=a["at_limit"] + at_limit.astype(self.dtype) * cfg.control_dt,
@@ -447,7 +455,12 @@ class MetricsReducer:
                     arm_force_rel_error=jnp.where(jnp.isfinite(a["arm_err"]), a["arm_err"], nan),
                     torque_saturation_s=a["sat"], torque_tracking_rms_Nm=jnp.sqrt(a["trk_sq"] / n_win),
                     estimator_error_rms_Nm=(jnp.sqrt(a["est_sq"] / n_win) if self.v_max is not None else nan),
-                    tsid_ok_fraction=tsid_frac, posture_rms_error_rad=jnp.sqrt(a["post_sq"] / n_win),
+                    tsid_ok_fraction=tsid_frac,
+                    qp_solved_fraction=jnp.where(a["qp_steps"] > 0,
+                                                 jnp.where(a["qp_solved"] >= a["qp_steps"], 1.0,
+                                                           a["qp_solved"] / jnp.maximum(a["qp_steps"], 1.0)),
+                                                 nan).astype(self.dtype),
+                    posture_rms_error_rad=jnp.sqrt(a["post_sq"] / n_win),
                     max_posture_error_rad=a["post_max"], joint_limit_s=a["at_limit"],
                     limit_joint=jnp.where(any_limit, worst % self.n_joints, -1).astype(jnp.int32),
                     limit_joint_upper=any_limit & (worst >= self.n_joints),

@@ -215,6 +215,9 @@ def test_feet_contacts_design_takes_the_arms_out_of_collision_only():
      "knee_bend is for double_support"),
     ({"parameters": {"mass_error": [0.1]}, "knee_bend": 1.0}, 1, DesignError, "l_ankle_pitch"),
     ({"parameters": {"mass_error": [0.1]}, "knee_bend": -0.6}, 1, DesignError, "l_knee"),
+    ({"parameters": {"mass_error": [0.1]}, "controller": "mpc"}, 1, DesignError, "controller 'mpc'"),
+    ({"experiment": "four_contacts", "parameters": {"mass_error": [0.1]}, "controller": "qp"}, 1, DesignError,
+     "controller 'qp' is for double_support"),
 ])
 def test_bad_designs_are_refused(design, size, error, match, tmp_path):
     with pytest.raises(error, match=match):
@@ -305,8 +308,9 @@ def _check_metrics_against_full_logs(ref, logs_fn, r):
                               and got["joint_limit_s"] == 0 and not got["plant_overflow"] and not got["plant_diverged"])
     assert not got["plant_overflow"]  # the jax plant's slots are static
     assert np.all(np.isfinite([got[k] for k in METRICS if k not in ("fall_time_s", "arm_force_rel_error",
-                                                                     "first_limit_time_s")]))
+                                                                     "first_limit_time_s", "qp_solved_fraction")]))
     assert np.isnan(got["fall_time_s"]) == (not got["fell"]) and np.isnan(got["arm_force_rel_error"])
+    assert np.isnan(got["qp_solved_fraction"]) and "qp_status" not in logs  # the analytic controller
 
 
 def _warp_or_skip():
@@ -564,7 +568,7 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
     T = 150
     update = jax.jit(red.update)
 
-    def run(bad_step, nan_step=-1):
+    def run(bad_step, nan_step=-1, qp_unsolved=None):
         acc = red.init()
         for k in range(T):
             log = dict(t=jnp.asarray(k * cfg.control_dt, dtype), base_height=jnp.asarray(0.6, dtype),
@@ -576,10 +580,15 @@ def test_success_counts_tsid_steps_without_a_quotient(dtype):
                        tau=jnp.zeros(3, dtype), tau_applied=jnp.zeros(3, dtype), tsid_ok=jnp.asarray(k != bad_step),
                        q=jnp.zeros(3, dtype), q_des=jnp.zeros(3, dtype), skin=jnp.zeros(2, bool),
                        arm_wrench_world=jnp.zeros((2, 6), dtype))
-            acc = update(acc, log)
+            if qp_unsolved is not None:  # the QP controller's status (0 solved, 1 at the iteration limit)
+                log["qp_status"] = jnp.asarray(1 if k in qp_unsolved else 0, jnp.int32)
+            acc = (update if qp_unsolved is None else red.update)(acc, log)
         return red.finalize(acc)
 
     good, bad, diverged = run(-1), run(70), run(-1, nan_step=90)
+    assert np.isnan(float(good["qp_solved_fraction"]))  # no QP in the logs
+    assert float(run(-1, qp_unsolved=())["qp_solved_fraction"]) == 1.0  # counts, as tsid_ok_fraction
+    assert float(run(-1, qp_unsolved=(3, 50, 149))["qp_solved_fraction"]) == pytest.approx((T - 3) / T, rel=1e-6)
     assert bool(good["success"]) and float(good["tsid_ok_fraction"]) == 1.0
     assert int(good["limit_joint"]) == -1 and int(good["first_limit_joint"]) == -1
     assert np.isnan(float(good["first_limit_time_s"])) and float(good["limit_joint_time_s"]) == 0.0
