@@ -708,7 +708,12 @@ def main(argv=None, prog=None):
                     help="the design's plant_impl, overridden (warp: MuJoCo Warp, float32 designs, needs warp-lang)")
     ap.add_argument("--stop-at-fall", action="store_true",
                     help="set the design's stop_at_fall: a rollout stops simulating once it has fallen")
-    ap.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first")
+    ap.add_argument("--distributed", action="store_true",
+                    help="call jax.distributed.initialize() first (under SLURM and other clusters it finds the "
+                         "processes itself; elsewhere give --coordinator, --num-processes and --process-id)")
+    ap.add_argument("--coordinator", default=None, help="with --distributed: HOST:PORT of process 0")
+    ap.add_argument("--num-processes", type=int, default=None, help="with --distributed: the number of processes")
+    ap.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's id (0 .. P-1)")
     ap.add_argument("--fail-after", type=int, default=None, help=argparse.SUPPRESS)  # tests of the resume
     ap.add_argument("--pause-after-chunk", type=float, default=0.0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -727,8 +732,19 @@ def main(argv=None, prog=None):
 
     if d0["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
+    given = [x is not None for x in (args.coordinator, args.num_processes, args.process_id)]
+    if any(given) and not (args.distributed and all(given)):
+        ap.error("--coordinator, --num-processes and --process-id go together, with --distributed")
     if args.distributed:
-        jax.distributed.initialize()
+        if jax.config.jax_platforms in ("cpu",) or os.environ.get("JAX_PLATFORMS") == "cpu":
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")  # the barriers between CPU processes
+        kw = {}
+        if all(given):
+            if not 0 <= args.process_id < args.num_processes:
+                ap.error(f"--process-id {args.process_id}: 0 .. {args.num_processes - 1}")
+            kw = dict(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                      process_id=args.process_id)
+        jax.distributed.initialize(**kw)
     devs = jax.local_devices()[: args.devices] if args.devices else None
     try:
         return run_sweep(design, args.size, args.out, duration=args.duration, robot=args.robot, chunk=args.chunk,

@@ -11,7 +11,8 @@
 # sizes above 32 take about 50 s each at batch 4096), STUDY_S SIZE DUR CHUNK, TUNE_S, DESIGN (probe and study;
 # default "default", e.g. experiments/designs/default_fast_plant.json), STUDY_ARGS (more sweep options of probe and study, e.g.
 # "--plant-impl warp"), BASELINE_N CPU_N (the study's MuJoCo C loop and CPU sweep rollouts, default 2 and 8), PROBE_DESIGNS (several designs probed
-# one after the other, default DESIGN) PROBE_S (limit of each). recycle: the study with the Warp plant and --stop-at-fall, once in chunks of CHUNK (PLAIN_S, with BASELINE_N MuJoCo C rollouts) and once per
+# one after the other, default DESIGN) PROBE_S (limit of each). recycle: after a Warp warm-up, the study with the Warp plant and --stop-at-fall in chunks of each of
+# PLAIN_CHUNKS (default CHUNK; PLAIN_S, with BASELINE_N MuJoCo C rollouts) and once per
 # slot count of SLOTS_LIST (default 2048) in one chunk of SIZE through recycled slots (SLOTS_S, SWAP_EVERY), each compared rollout by rollout (compare_SLOTS.json; all in recycle.tgz);
 # OLD_TREE (a folder in the tree holding an older checkout, e.g. from git archive): the plain study with that code too. qpstudy: the QP-controller design
 # (experiments/designs/default_qp.json) through QP_SLOTS recycled slots (QPSTUDY_S), in study_qp.tgz. WARP_TAR (e.g. "/tmp/wparts/part*"): warp-lang for the
@@ -55,15 +56,20 @@ recycle) # the study (Warp plant, stop at fall) as before (micro-batches of whol
   WS="--design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --robot $R --plant-impl warp --stop-at-fall --no-plots"
   # first MuJoCo Warp's kernel compilation (about 60 s, once per machine), so that no timed run pays it
   step warp_warmup 150 python3 -m experiments.sweep $WS --size 16 --duration 0.05 --chunk 16 --out $OUT/warmup
-  step study_plain ${PLAIN_S:-240} python3 -m experiments.sweep $WS --chunk ${CHUNK:-2048} --baseline-rollouts ${BASELINE_N:-2} --out $OUT/study_plain
+  first=""
+  for c in ${PLAIN_CHUNKS:-${CHUNK:-2048}}; do
+    step study_plain$c ${PLAIN_S:-240} python3 -m experiments.sweep $WS --chunk $c --baseline-rollouts ${BASELINE_N:-2} --out $OUT/study_plain$c
+    first=${first:-study_plain$c}
+  done
   if [ -n "${OLD_TREE:-}" ]; then # the same plain study with an older checkout of the code (before/after)
-    step study_plain_old ${PLAIN_S:-240} env PYTHONPATH=/tmp/site:$PWD/$OLD_TREE bash -c "cd $OLD_TREE && python3 -m experiments.sweep $WS --robot $PWD/$R --chunk ${CHUNK:-2048} --out $PWD/$OUT/study_plain_old"
+    c=${PLAIN_CHUNKS%% *}; c=${c:-${CHUNK:-2048}}
+    step study_old_plain$c ${PLAIN_S:-240} env PYTHONPATH=/tmp/site:$PWD/$OLD_TREE bash -c "cd $OLD_TREE && python3 -m experiments.sweep $WS --robot $PWD/$R --chunk $c --out $PWD/$OUT/study_old_plain$c"
   fi
   for s in ${SLOTS_LIST:-2048}; do
     step study_slots$s ${SLOTS_S:-200} python3 -m experiments.sweep $WS --chunk ${SIZE:-4096} --slots $s --swap-every ${SWAP_EVERY:-1} --out $OUT/study_slots$s
-    python3 -c "import json, sys; from experiments.sweep import compare_sweeps; print(json.dumps(compare_sweeps(sys.argv[1], sys.argv[2]), indent=1))" $OUT/study_plain $OUT/study_slots$s > $OUT/compare_slots$s.json 2>&1; cat $OUT/compare_slots$s.json
+    python3 -c "import json, sys; from experiments.sweep import compare_sweeps; print(json.dumps(compare_sweeps(sys.argv[1], sys.argv[2]), indent=1))" $OUT/$first $OUT/study_slots$s > $OUT/compare_slots$s.json 2>&1; cat $OUT/compare_slots$s.json
   done
-  (cd $OUT && tar czf recycle.tgz study_*/summary.json study_*/manifest.json study_*/results.npz study_*.log compare_*.json 2>/dev/null; rm -rf study_plain study_slots* warmup) ;;
+  (cd $OUT && tar czf recycle.tgz study_*/summary.json study_*/manifest.json study_*/results.npz study_*.log compare_*.json 2>/dev/null; rm -rf study_* warmup) ;;
 qpstudy) # the default study with the QP controller through recycled slots: its QP solved fraction
   step study_qp ${QPSTUDY_S:-240} python3 -m experiments.sweep --design experiments/designs/default_qp.json --size ${SIZE:-4096} --duration ${DUR:-4} --robot $R --plant-impl warp --stop-at-fall --no-plots --chunk ${SIZE:-4096} --slots ${QP_SLOTS:-2048} --out $OUT/study_qp
   (cd $OUT && tar czf study_qp.tgz study_qp/summary.json study_qp/manifest.json study_qp/results.npz study_qp.log 2>/dev/null; rm -rf study_qp) ;;

@@ -3,6 +3,12 @@ the table of a design, the chunked results folder and its resume, the refusal of
 design's folder, and the metrics of every row against the closed form."""
 
 import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +19,10 @@ from wbc_jax.sim import sweep
 PARAMS = {"kp": sweep.Parameter(30.0, "1/s^2", "posture stiffness", 0.0, strict_low=True),
           "gain": sweep.Parameter(1.0, "", "a gain", -2.0, 2.0),
           "half_gain": sweep.Parameter("gain", "", "like gain by default")}
+
+
+ROOT = Path(__file__).resolve().parents[2]
+SIZE, CHUNK = 12, 2  # the multi-process sweep: 6 chunks of 2 rollouts, one per device of a process
 
 
 class ClosedForm(sweep.ChunkRunner):
@@ -64,3 +74,74 @@ def test_chunks_resume_and_refuse_another_design(tmp_path):
         sweep.run_chunks(other, sweep.expand_table(other, PARAMS), out, make, quiet=True, log=lambda *a: None)
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (out / "chunks").iterdir()) == before
     assert json.loads((out / "manifest.json").read_text())["design_hash"] == sweep.design_hash(d)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _processes(out, pause=0.0, nproc=2):
+    """Start the ``nproc`` processes of one multi-process sweep into ``out``."""
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return [subprocess.Popen([sys.executable, "-m", "tests.sim.distributed_worker", str(port), str(nproc), str(p),
+                              str(out), str(pause)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT) for p in range(nproc)]
+
+
+def _wait(procs, timeout=240):
+    logs = [p.communicate(timeout=timeout)[0].decode() for p in procs]
+    assert all(p.returncode == 0 for p in procs), "\n".join(x[-3000:] for x in logs)
+    return logs
+
+
+def _columns(out):
+    store = sweep.Store(out, None, SIZE // CHUNK, CHUNK)
+    parts = [store.read_chunk(i) for i in range(SIZE // CHUNK)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def test_two_processes_give_the_results_of_one_and_resume_after_a_kill(tmp_path):
+    """The engine's multi-host path: two processes on 127.0.0.1 (CPU backend, ``jax.distributed``,
+    two host devices each) share one results folder; process p computes the chunks i % 2 == p,
+    process 0 consolidates. Their chunks equal those of one process. Killed mid-way (both, after
+    process 1 wrote its first chunk, as a scheduler ends a job whose task died) and started
+    again, the sweep completes with the same chunks, none computed twice."""
+    d = _design(size=SIZE)
+    table = sweep.expand_table(d, PARAMS)
+    one, _, _ = sweep.run_chunks(d, table, tmp_path / "one", lambda devs: ClosedForm(d, devs, tuple(PARAMS)),
+                                 chunk=CHUNK, quiet=True, log=lambda *a: None)
+    ref = _columns(one.out)
+
+    logs = _wait(_processes(tmp_path / "two"))
+    assert "process 0: consolidated, 2 local devices" in logs[0] and "process 1: done" in logs[1]
+    man = json.loads((tmp_path / "two" / "manifest.json").read_text())
+    assert [r["n_processes"] for r in man["runs"]] == [2]
+    assert {i: man["chunks"][str(i)]["process"] for i in range(SIZE // CHUNK)} == {i: i % 2 for i in range(6)}
+    got = _columns(tmp_path / "two")
+    assert set(got) == set(ref)
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+
+    out = tmp_path / "killed"
+    procs = _processes(out, pause=60.0)
+    rec = out / "chunks" / "chunk_000001.json"  # process 1's first chunk
+    t0 = time.time()
+    while not rec.exists() and all(p.poll() is None for p in procs) and time.time() - t0 < 240:
+        time.sleep(0.05)
+    for p in procs:
+        p.kill()
+        p.communicate()
+    assert rec.exists()
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz")}
+    assert 1 <= len(first) < SIZE // CHUNK
+    _wait(_processes(out))
+    man = json.loads((out / "manifest.json").read_text())
+    kept = sorted(int(n[6:12]) for n in first)  # every chunk once: the killed run's kept, the others run 1's
+    assert [man["chunks"][str(i)]["run"] for i in range(SIZE // CHUNK)] == [0 if i in kept else 1 for i in range(6)]
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz") if p.name in first} == first
+    got = _columns(out)
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
