@@ -122,6 +122,107 @@ def tsid_problems(robot, feet, dtype, weights=None):
     return states, problem, build
 
 
+def one_robot_step(robot, states, problem, build, step, repeats, iters):
+    """One robot's controller step on this device, unbatched, against the same step with the QP
+    solved by ProxQP (``proxsuite``'s dense solver, C++, warm-started as the closed loop is):
+    the F/T joint-torque estimation (:func:`wbc_jax.estimation.estimate_joint_torques`, both
+    feet's wrenches unknown), then the step at a state one control period after the one the
+    warm start comes from. ``wbc_jax``: the jitted model quantities, QP build and solve
+    (:data:`LOOP_QP_ITERS` iterations, warm). ``proxqp``: the jitted model quantities and QP
+    build, the problem copied to NumPy, ProxQP's solve warm-started from the previous
+    solution (``eps_abs`` 1e-8), the torques from its solution. Medians of ``repeats`` calls,
+    each with its solved flag and the two torques' largest difference."""
+    import jax.numpy as jnp
+    import proxsuite
+
+    from wbc_jax.control import qp as QP
+    from wbc_jax.control.controller import contact_frames
+    from wbc_jax.estimation import Contact, estimate_joint_torques, predict_ft
+
+    s0 = jax.tree_util.tree_map(lambda x: x[0], states(1, seed=7))
+    dt = 0.01
+    s1 = s0.replace(joint_positions=s0.joint_positions + dt * s0.joint_velocities,
+                    base_position=s0.base_position + dt * s0.base_velocity[:3])
+    # the F/T estimation: the readings the model predicts at s1 with both feet in contact
+    feet = contact_frames(robot, "foot")
+    contacts = tuple(Contact(f, (0.0, 0.0, 0.0)) for f in feet)
+    dtype = s1.joint_positions.dtype
+    acc = jnp.zeros(robot.nv, dtype)
+    from wbc_jax.dynamics import total_mass
+
+    half = 0.5 * 9.81 * float(total_mass(robot))  # each foot carrying half the weight
+    w_feet = jnp.asarray([[0.0, 0.0, half, 0.0, 0.0, 0.0]] * 2, dtype)
+    ft = jax.jit(lambda s: predict_ft(robot, s, acc, contacts, w_feet))(s1)
+    estimate = jax.jit(lambda s, f: estimate_joint_torques(robot, s, acc, f, contacts))
+    t_est = _median_time(estimate, (s1, ft), repeats)
+
+    # wbc_jax: warm-started from the previous period's solution, the loop's iterations
+    warm = jax.jit(lambda s: step_warm_start(problem, s, iters))(s0)
+    ours = jax.jit(lambda s, w: step(s, w, LOOP_QP_ITERS))
+    t_ours = _median_time(ours, (s1, warm), repeats)
+    tau_ours, status_ours, _ = ours(s1, warm)
+
+    # ProxQP on the same problems
+    build_j = jax.jit(build)
+
+    def as_numpy(p):
+        p = jax.device_get(p)
+        H, g, A, b, C, d = (np.asarray(x, np.float64) for x in (p.H, p.g, p.A, p.b, p.C, p.d))
+        return H, g, A, b, C, d, np.asarray(p.T, np.float64), np.asarray(p.t0, np.float64)
+
+    t_build = _median_time(build_j, (s1,), repeats)  # model quantities and the QP, both paths' common part
+    H, g, A, b, C, d, _, _ = as_numpy(build_j(s0))
+    nx, ne, ni = H.shape[0], A.shape[0], C.shape[0]
+    lower = np.full(ni, -1e30)
+
+    def solve_prox(arrs, guess=None):
+        H, g, A, b, C, d, T, t0 = arrs
+        qp = proxsuite.proxqp.dense.QP(nx, ne, ni)
+        qp.settings.eps_abs = 1e-8
+        qp.settings.eps_rel = 0.0
+        if guess is not None:
+            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+        qp.init(H, g, A, b, C, lower, d)
+        qp.solve(*guess) if guess is not None else qp.solve()
+        r = qp.results
+        return T @ r.x + t0, r.info.status == proxsuite.proxqp.PROXQP_SOLVED, (r.x.copy(), r.y.copy(), r.z.copy())
+
+    _, ok0, guess = solve_prox(as_numpy(build_j(s0)))
+
+    def prox_step(s):
+        return solve_prox(as_numpy(build_j(s)), guess)
+
+    prox_step(s1)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        tau_prox, ok_prox, _ = prox_step(s1)
+        ts.append(time.perf_counter() - t0)
+    t_prox = float(np.median(ts))
+    diff = float(np.max(np.abs(np.asarray(tau_ours) - tau_prox)))
+    out = dict(estimation_us=1e6 * t_est, model_and_qp_build_us=1e6 * t_build,
+               wbc_jax=dict(step_us=1e6 * t_ours, qp_iters=LOOP_QP_ITERS, warm_started=True,
+                            solved=bool(int(status_ours) == QP.SOLVED)),
+               proxqp=dict(step_us=1e6 * t_prox, eps_abs=1e-8, warm_started=True, solved=bool(ok_prox),
+                           version=getattr(proxsuite, "__version__", None)),
+               estimation_plus_step_us=dict(wbc_jax=1e6 * (t_est + t_ours), proxqp=1e6 * (t_est + t_prox)),
+               tau_max_abs_difference_Nm=diff)
+    print(f"one robot, one control step: F/T estimation {out['estimation_us']:.0f} us; QP-TSID step, warm-started: "
+          f"wbc_jax ({LOOP_QP_ITERS} iterations) {out['wbc_jax']['step_us']:.0f} us "
+          f"({'solved' if out['wbc_jax']['solved'] else 'not solved'}), ProxQP {out['proxqp']['step_us']:.0f} us "
+          f"({'solved' if ok_prox else 'not solved'}); estimation + step: {out['estimation_plus_step_us']['wbc_jax']:.0f} "
+          f"and {out['estimation_plus_step_us']['proxqp']:.0f} us (of which the jitted model quantities and QP "
+          f"build {out['model_and_qp_build_us']:.0f} us); torques differ by {diff:.2e} N m at most")
+    return out
+
+
+def step_warm_start(problem, state, iters):
+    """The QP's warm start of ``state``'s solution (``iters`` iterations, cold)."""
+    from wbc_jax.control import qp_tsid as QT
+
+    return QT.qp_tsid(*problem(state), iters=iters).qp.warm
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robot", default="iCubGazeboV2_5", help="icub-models name, URDF or generated MJCF path")
@@ -138,6 +239,9 @@ def main(argv=None):
     ap.add_argument("--warm-iters", type=int, nargs="*", default=None,
                     help="iteration counts for warm-started solves one control period later, at the largest batch "
                          f"(default: the closed loop's, {LOOP_QP_ITERS}; none: give the option without values)")
+    ap.add_argument("--proxqp", action="store_true",
+                    help="also time one robot's controller step with the QP solved by ProxQP (proxsuite, C++), "
+                         "beside the same step with wbc_jax's solver and the F/T torque estimation (batch 1)")
     ap.add_argument("--out", default="results/qp_benchmark.json")
     args = ap.parse_args(argv)
     if args.warm_iters is None:
@@ -174,11 +278,11 @@ def main(argv=None):
 
     build_b, solve_b, step_b = jax.jit(jax.vmap(build)), jax.jit(jax.vmap(solve)), jax.jit(jax.vmap(step))
     solve_1, step_1 = jax.jit(solve), jax.jit(step)
-    rows, ablation, warm_rows, single = [], [], [], None
+    rows, ablation, warm_rows, single, one_robot = [], [], [], None, None
 
     def report():
         out = dict(robot=robot.name, dtype=str(jnp.dtype(dtype)), iters=args.iters, qp_sizes=sizes, batch_1=single,
-                   rows=rows, iteration_ablation=ablation, warm_started=warm_rows,
+                   rows=rows, iteration_ablation=ablation, warm_started=warm_rows, one_robot_step=one_robot,
                    device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform, jax=jax.__version__)
         write_report(args.out, out)
         return out
@@ -196,6 +300,9 @@ def main(argv=None):
     print(f"batch 1 (no vmap): solve {single['solve_us']:.1f} us, whole step {single['step_us']:.1f} us, "
           f"{QP.STATUS_NAMES[status1]}")
     report()
+    if args.proxqp:
+        one_robot = one_robot_step(robot, states, problem, build, step, args.repeats * 5, args.iters)
+        report()
     print(f"{'batch':>6} {'solve us/call':>14} {'solve us/robot':>15} {'step us/call':>13} {'step us/robot':>14} "
           f"{'solved':>7}")
     for B in args.batch:

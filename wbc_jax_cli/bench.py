@@ -100,7 +100,8 @@ def _bench_qp(args, argv):
     def job():
         from experiments import qp_benchmark
 
-        fwd = options(args, "robot", "batch", "iters", "repeats", "feet", "ablate_iters", "ablate_bounds", "warm_iters")
+        fwd = options(args, "robot", "batch", "iters", "repeats", "feet", "ablate_iters", "ablate_bounds", "warm_iters",
+                      "proxqp")
         fwd += ["--out", str(out / "qp_benchmark.json")] + (["--float32"] if args.precision == "float32" else [])
         return call_main(qp_benchmark.main, fwd), {"results": "qp_benchmark.json"}
 
@@ -280,8 +281,11 @@ def register(sub):
     p.add_argument("--ablate-bounds", action="store_true",
                    help="repeat the iteration ablation with the torque limits as dense rows")
     p.add_argument("--warm-iters", type=int, nargs="+", default=[], metavar="K",
-                   help="also time, at the largest batch, warm-started solves and steps one control period later "
-                        "with K iterations")
+                   help="time, at the largest batch, warm-started solves and steps one control period later "
+                        "with K iterations (default: the closed loop's own count, 25)")
+    p.add_argument("--proxqp", action="store_true",
+                   help="also time one robot's controller step (F/T estimation, QP-TSID warm-started) against the "
+                        "same step with the QP solved by ProxQP (proxsuite)")
     add_common(p, "results/bench_qp", batch=False, seed=False)
     p.set_defaults(func=_bench_qp)
     p = bs.add_parser("qp-float32-accuracy", help="how far the QP controller's float32 torques are from float64",

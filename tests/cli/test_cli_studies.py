@@ -165,12 +165,18 @@ def test_bench_qp_float32_accuracy_tiny_run(tmp_path):
 @pytest.mark.expensive
 def test_bench_qp_tiny_run(tmp_path):
     argv = _moved(example("bench", "qp"), tmp_path / "qp") + ["--batch", "1", "--iters", "2", "--repeats", "1",
-                                                              "--precision", "float32"]
+                                                              "--precision", "float32", "--proxqp"]
     code, _, err = call(*argv)
     assert code == 0, err
     doc = json.loads((tmp_path / "qp" / "qp_benchmark.json").read_text())
     assert doc["dtype"] == "float32" and doc["iters"] == 2 and doc["qp_sizes"]["n"] > 0
     assert doc["batch_1"]["solve_us"] > 0 and doc["batch_1"]["step_us"] > 0
+    assert "solved_fraction" in doc["batch_1"] and "solved_fraction" in doc["rows"][0]
+    # the default warm-started case at the closed loop's iterations, with its solved fraction
+    assert [w["iters"] for w in doc["warm_started"]] == [25] and 0 <= doc["warm_started"][0]["solved_fraction"] <= 1
+    one = doc["one_robot_step"]  # the same step through ProxQP: solved, the same torques
+    assert one["wbc_jax"]["step_us"] > 0 and one["proxqp"]["step_us"] > 0 and one["proxqp"]["solved"]
+    assert one["tau_max_abs_difference_Nm"] < 1e-2  # float32 here (1e-8 N m in float64)
     assert [r["batch"] for r in doc["rows"]] == [1] and doc["rows"][0]["solve_us_per_robot"] > 0
     rec = _run_record(tmp_path / "qp" / "run.json")
     assert rec["options"]["batch"] == [1] and rec["options"]["precision"] == "float32"
