@@ -19,6 +19,20 @@ rewritten after every batch. ``--qr-unroll U`` sets the controller's
 take the QR path). ``--plant-impl warp`` steps the plant with MuJoCo Warp through MJX
 (:data:`wbc_jax.sim.PLANT_IMPLS`; float32 only, needs ``warp-lang``); every row
 then records ``plant_overflow_fraction``, the robots whose contacts ran out of slots (0 expected).
+
+``--stages`` splits, at the largest batch, the closed loop's wall time per control period (its
+run time over the scan's iterations: the control periods and the first, which evaluates the
+initial state) into its stages, each timed apart as a compiled ``lax.scan``
+of ``STAGE_REPEATS`` control periods over the same batch (``vmap``), from the state the run
+ended in (positions; at rest): ``plant`` (the period's ``substeps`` MJX steps with the
+actuation layer's plant side), ``sensors`` (encoders, base state, F/T readings, skin flags),
+``estimation`` (the F/T joint-torque estimate: only with motor actuation, which this
+benchmark does not run, so 0), ``controller`` (the whole-body controller's step, the QP
+inside), ``actuation`` (the actuation layer's command), ``bookkeeping`` (the period's log:
+contact wrenches, sole poses, overflow flag). The table gives each stage's microseconds per
+period and per robot-second, its share, and how far the stages' sum is from the measured
+total (``unaccounted``: the loop's own carry and selections, and what running the stages
+together saves or costs).
 """
 
 from __future__ import annotations
@@ -74,6 +88,127 @@ def _experiment(args):
     return e, params_for
 
 
+STAGE_REPEATS = 10  # control periods per timed scan of a stage
+
+
+def _scan_time(fn, carry, repeats=STAGE_REPEATS):
+    """Seconds per iteration of ``carry = fn(carry)`` run ``repeats`` times in one compiled scan
+    (compiled and run once first)."""
+    import time
+
+    def many(c):
+        return jax.lax.scan(lambda c, _: (fn(c), None), c, None, length=repeats)[0]
+
+    compiled = jax.jit(many).lower(carry).compile()
+    jax.block_until_ready(compiled(carry))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(carry))
+    return (time.perf_counter() - t0) / repeats
+
+
+def stage_split(e, plant, params, keys, cfg, qpos_end, total_period_s):
+    """The per-stage times of one control period of the batch (module doc, ``--stages``)."""
+    from mujoco import mjx
+
+    from wbc_jax.actuation import IdealActuation, ideal_actuation
+    from wbc_jax.actuation.layer import ActuationInputs
+    from wbc_jax.control import fsm as FSM
+    from wbc_jax.control.controller import Controller, Observation
+    from wbc_jax.sim import contact_wrenches, plant_data, plant_overflow, sense
+    from wbc_jax.sim.loop import _controller_config
+
+    robot, m = e["robot"], plant.mjx_model
+    fdt = m.body_mass.dtype
+    dtype = params.q_des.dtype
+    act = IdealActuation(ideal_actuation)
+    controller = Controller(robot, jnp.asarray(e["centres"], dtype),
+                            jnp.asarray(e["arm_points"] if e["arm_points"] is not None else np.zeros((2, 3)), dtype),
+                            _controller_config(cfg))
+    groups = [(g,) for g in plant.foot_geoms] + (list(plant.arm_geoms) if cfg.arms else [])
+    d_base = jax.tree_util.tree_map(lambda x: x.astype(fdt) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                    plant_data(plant))
+
+    def start(qpos, p, k):  # one robot at rest at qpos: plant data, sensor readings, controller state
+        d = mjx.forward(m, d_base.replace(qpos=jnp.asarray(qpos, fdt)))
+        state, ft, skin = sense(robot, plant, d, k, p.ft_noise)
+        obs = Observation(state, jnp.zeros((), dtype), skin, ft)
+        cstate = controller.init(p, obs)
+        tau, _, _ = controller.step(p, cstate, obs)
+        return d, obs, cstate, tau
+
+    d, obs, cstate, tau = jax.jit(jax.vmap(start))(jnp.asarray(qpos_end), params, keys)
+    ctl_carry = jax.vmap(lambda s: act.init(robot, s))(obs.state)
+
+    def plant_stage(c):
+        dd, command = c
+
+        def one(dd, command):
+            return jax.lax.fori_loop(0, cfg.substeps, lambda _, x: mjx.step(m, x.replace(
+                ctrl=act.plant(m, command, x.qvel))), dd)
+
+        return jax.vmap(one)(dd, command), command
+
+    def sensors_stage(c):
+        dd, kk, acc = c
+        st, ft, skin = jax.vmap(lambda x, k, p: sense(robot, plant, x, k, p.ft_noise))(dd, kk, params)
+        kk = jax.vmap(lambda k: jax.random.split(k)[0])(kk)
+        return dd, kk, acc + jnp.sum(ft) + jnp.sum(st.joint_positions)
+
+    def controller_stage(c):
+        cs, acc = c
+        tau_, cs, _ = jax.vmap(controller.step)(params, cs, obs)
+        return cs, acc + jnp.sum(tau_)
+
+    def actuation_stage(c):
+        carry, acc = c
+
+        def one(carry, t, o, cs):
+            a = FSM.active_tasks(cs.fsm)
+            inp = ActuationInputs(state=o.state, ft=o.ft, arm_active=jnp.stack([a.left_arm, a.right_arm]))
+            command, carry, _ = act.command(robot, carry, t, inp, 1, cfg)
+            return carry, jnp.sum(command)
+
+        carry, out = jax.vmap(one)(carry, tau, obs, cstate)
+        return carry, acc + jnp.sum(out)
+
+    def bookkeeping_stage(c):
+        dd, acc = c
+
+        def one(x):
+            wc = contact_wrenches(plant, x, groups)
+            return (jnp.sum(wc) + jnp.sum(x.site_xpos[plant.sole_sites]) + jnp.sum(x.site_xmat[plant.sole_sites])
+                    + plant_overflow(plant, x).astype(wc.dtype))
+
+        return dd, acc + jnp.sum(jax.vmap(one)(dd))
+
+    zero = jnp.zeros((), dtype)
+    command = jax.vmap(lambda cs, t, o, c0: act.command(robot, c0, t, ActuationInputs(
+        state=o.state, ft=o.ft, arm_active=jnp.zeros(2, bool)), 1, cfg)[0])(cstate, tau, obs, ctl_carry)
+    t = dict(plant=_scan_time(plant_stage, (d, command)),
+             sensors=_scan_time(sensors_stage, (d, keys, zero)),
+             estimation=0.0,
+             controller=_scan_time(controller_stage, (cstate, zero)),
+             actuation=_scan_time(actuation_stage, (ctl_carry, zero)),
+             bookkeeping=_scan_time(bookkeeping_stage, (d, zero)))
+    total_parts = sum(t.values())
+    batch = int(np.shape(keys)[0])
+    per_robot_second = 1.0 / (cfg.control_dt * batch)  # periods per robot-second of the batch
+    rows = {k: dict(us_per_period=1e6 * v, us_per_robot_second=1e6 * v * per_robot_second,
+                    share_of_total=v / total_period_s) for k, v in t.items()}
+    return dict(batch=batch, repeats=STAGE_REPEATS, stages=rows, sum_us_per_period=1e6 * total_parts,
+                total_us_per_period=1e6 * total_period_s,
+                unaccounted_fraction=(total_period_s - total_parts) / total_period_s,
+                note="estimation: ideal actuation (no F/T torque estimate in this benchmark's loop)")
+
+
+def print_stages(sp):
+    print(f"stages at batch {sp['batch']} (us per control period, us per robot-second, share of the loop's total):")
+    for k, r in sp["stages"].items():
+        print(f"  {k:<12} {r['us_per_period']:12.1f} {r['us_per_robot_second']:12.3f} {100 * r['share_of_total']:7.1f} %")
+    print(f"  {'sum':<12} {sp['sum_us_per_period']:12.1f}   total {sp['total_us_per_period']:.1f}: unaccounted "
+          f"{100 * sp['unaccounted_fraction']:.1f} %")
+
+
 def run(args):
     """The benchmark of the module doc, with ``HOUSEHOLDER_UNROLL`` set to ``args.qr_unroll``
     for its duration (restored afterwards, also on an error)."""
@@ -110,14 +245,20 @@ def _run(args, qr_unroll):
 
         plant = plant_for_worlds(e["plant"], min(args.chunk or batch, batch))
 
-        def one(p, k):
-            logs = rollout(e["robot"], plant, p, cfg, e["qpos0"], k, sole_centres=e["centres"],
-                           arm_points=e["arm_points"])
+        def _metrics(logs):
             h = logs["base_height"]
             out = dict(fell=jnp.min(h) < h[0] - 0.1, tsid_ok=jnp.mean(logs["tsid_ok"]), final_com=logs["com"][-1],
                        overflow=jnp.any(logs["plant_overflow"]))
             if cfg.controller == "qp":
                 out["qp_solved"] = jnp.mean(logs["qp_status"] == QP.SOLVED)
+            return out
+
+        def one(p, k):
+            logs = rollout(e["robot"], plant, p, cfg, e["qpos0"], k, sole_centres=e["centres"],
+                           arm_points=e["arm_points"])
+            out = _metrics(logs)
+            if args.stages:  # the final plant positions, where the stages are timed from
+                out["qpos_end"] = logs["qpos"][-1]
             return out
 
         if args.chunk and args.chunk < batch:
@@ -133,6 +274,10 @@ def _run(args, qr_unroll):
                    plant_overflow_fraction=float(np.mean(np.asarray(out["overflow"]))))
         if "qp_solved" in out:
             row["qp_solved_fraction"] = float(np.mean(np.asarray(out["qp_solved"])))
+        if args.stages and batch == max(args.batches):
+            row["stages"] = stage_split(e, plant, batched, keys, cfg, np.asarray(out["qpos_end"]),
+                                        t_run / (cfg.n_control + 1))  # (the scan's first iteration evaluates
+            print_stages(row["stages"])  # the initial state with a plant and a controller period of its own)
         rows.append(row)
         print(f"batch {batch:6d}  compile {t_compile:7.1f} s  run {t_run:8.2f} s  "
               f"{row['sim_seconds_per_wall_second']:9.2f} sim-s/wall-s  fell {row['fell_fraction']:.3f}", flush=True)
@@ -163,6 +308,8 @@ def main(argv=None):
                     help="unroll of the controller's Householder QR loops (1: loops, 0: fully unrolled)")
     ap.add_argument("--plant-impl", choices=("jax", "warp"), default="jax",
                     help="MJX implementation of the plant (warp: MuJoCo Warp, float32, needs warp-lang)")
+    ap.add_argument("--stages", action="store_true",
+                    help="split the largest batch's time per control period into the loop's stages")
     ap.add_argument("--out", default="results/closed_loop_benchmark.json")
     args = ap.parse_args(argv)
     if args.plant_impl == "warp":

@@ -47,6 +47,8 @@ def _bench_closed_loop(args, argv):
                "--chunk", str(args.chunk), "--out", str(out / "closed_loop_benchmark.json")]
         if args.precision == "float32":
             fwd.append("--float32")
+        if args.stages:
+            fwd.append("--stages")
         return call_main(closed_loop_benchmark.main, fwd), {"results": "closed_loop_benchmark.json"}
 
     return run_recorded(out, argv, args, job)
@@ -231,6 +233,9 @@ def register(sub):
     p.add_argument("--batch", type=int, nargs="+", default=[1, 4096], help="batch sizes")
     p.add_argument("--duration", type=float, default=2.0, help="simulated seconds per rollout (default 2)")
     p.add_argument("--chunk", type=int, default=0, help="robots per sequential vmapped chunk (0: whole batch)")
+    p.add_argument("--stages", action="store_true",
+                   help="split the largest batch's time per control period into the loop's stages (plant, "
+                        "sensors, estimation, controller, actuation, bookkeeping), each timed apart")
     add_common(p, "results/bench_closed_loop", batch=False, seed=False)
     p.set_defaults(func=_bench_closed_loop)
     p = bs.add_parser("identification", help="inertial identification on a simulated dataset",

@@ -43,7 +43,7 @@ TINY = {
     ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation",
                             "--no-single"],
     ("run", "estimation-noise"): ["--cases", "6"],
-    ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0"],
+    ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0", "--stages"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
                                   "--contact-cases", "4", "--simulator", "prescribed"],  # no MJX compilation
     # (no plant_step: one more MJX step to compile; the harness is the same for every case)
@@ -284,6 +284,10 @@ def test_study_and_benchmark_examples():
     rows = json.loads((closed / "closed_loop_benchmark.json").read_text())["rows"]
     assert [r["batch"] for r in rows] == [1] and rows[0]["duration_s"] == pytest.approx(0.02)
     assert rows[0]["sim_seconds_per_wall_second"] > 0 and rows[0]["fell_fraction"] == 0.0
+    sp = rows[0]["stages"]  # the per-stage split of the time per control period
+    assert set(sp["stages"]) == {"plant", "sensors", "estimation", "controller", "actuation", "bookkeeping"}
+    assert sp["stages"]["plant"]["us_per_period"] > 0 and sp["stages"]["controller"]["us_per_period"] > 0
+    assert sp["sum_us_per_period"] == pytest.approx(sum(r["us_per_period"] for r in sp["stages"].values()))
     doc = json.loads((ident / "inertial_benchmark.json").read_text())
     assert doc["dataset"]["samples"] == 300 and doc["dataset"]["trajectories"] == 2
     assert doc["dataset"]["simulator"] == "prescribed"

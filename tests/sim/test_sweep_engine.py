@@ -106,26 +106,16 @@ def _columns(out):
 def test_two_processes_give_the_results_of_one_and_resume_after_a_kill(tmp_path):
     """The engine's multi-host path: two processes on 127.0.0.1 (CPU backend, ``jax.distributed``,
     two host devices each) share one results folder; process p computes the chunks i % 2 == p,
-    process 0 consolidates. Their chunks equal those of one process. Killed mid-way (both, after
-    process 1 wrote its first chunk, as a scheduler ends a job whose task died) and started
-    again, the sweep completes with the same chunks, none computed twice."""
+    process 0 consolidates. Killed mid-way (both, after process 1 wrote its first chunk, as a
+    scheduler ends a job whose task died) and started again, the two processes complete the
+    sweep, none of the chunks computed twice, and its chunks equal those of one process."""
     d = _design(size=SIZE)
     table = sweep.expand_table(d, PARAMS)
     one, _, _ = sweep.run_chunks(d, table, tmp_path / "one", lambda devs: ClosedForm(d, devs, tuple(PARAMS)),
                                  chunk=CHUNK, quiet=True, log=lambda *a: None)
     ref = _columns(one.out)
 
-    logs = _wait(_processes(tmp_path / "two"))
-    assert "process 0: consolidated, 2 local devices" in logs[0] and "process 1: done" in logs[1]
-    man = json.loads((tmp_path / "two" / "manifest.json").read_text())
-    assert [r["n_processes"] for r in man["runs"]] == [2]
-    assert {i: man["chunks"][str(i)]["process"] for i in range(SIZE // CHUNK)} == {i: i % 2 for i in range(6)}
-    got = _columns(tmp_path / "two")
-    assert set(got) == set(ref)
-    for k in ref:
-        np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
-
-    out = tmp_path / "killed"
+    out = tmp_path / "two"
     procs = _processes(out, pause=60.0)
     rec = out / "chunks" / "chunk_000001.json"  # process 1's first chunk
     t0 = time.time()
@@ -137,11 +127,16 @@ def test_two_processes_give_the_results_of_one_and_resume_after_a_kill(tmp_path)
     assert rec.exists()
     first = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz")}
     assert 1 <= len(first) < SIZE // CHUNK
-    _wait(_processes(out))
+    logs = _wait(_processes(out))
+    assert "process 0: consolidated, 2 local devices" in logs[0] and "process 1: done" in logs[1]
     man = json.loads((out / "manifest.json").read_text())
-    kept = sorted(int(n[6:12]) for n in first)  # every chunk once: the killed run's kept, the others run 1's
+    assert [r["n_processes"] for r in man["runs"]] == [2, 2]
+    # process p computed the chunks i % 2 == p; every chunk once: the killed run's kept, the others run 1's
+    assert {i: man["chunks"][str(i)]["process"] for i in range(SIZE // CHUNK)} == {i: i % 2 for i in range(6)}
+    kept = sorted(int(n[6:12]) for n in first)
     assert [man["chunks"][str(i)]["run"] for i in range(SIZE // CHUNK)] == [0 if i in kept else 1 for i in range(6)]
     assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("*.npz") if p.name in first} == first
     got = _columns(out)
+    assert set(got) == set(ref)
     for k in ref:
         np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
