@@ -132,11 +132,11 @@ def stage_split(e, plant, params, keys, cfg, qpos_end, total_period_s):
         d = mjx.forward(m, d_base.replace(qpos=jnp.asarray(qpos, fdt)))
         state, ft, skin = sense(robot, plant, d, k, p.ft_noise)
         obs = Observation(state, jnp.zeros((), dtype), skin, ft)
-        cstate = controller.init(p, obs)
-        tau, _, _ = controller.step(p, cstate, obs)
-        return d, obs, cstate, tau
+        return d, obs, controller.init(p, obs)
 
-    d, obs, cstate, tau = jax.jit(jax.vmap(start))(jnp.asarray(qpos_end), params, keys)
+    d, obs, cstate = jax.jit(jax.vmap(start))(jnp.asarray(qpos_end), params, keys)
+    tau = jnp.zeros((keys.shape[0], robot.n_joints), dtype)  # the actuation stage's input (its cost does not
+    # depend on the values)
     ctl_carry = jax.vmap(lambda s: act.init(robot, s))(obs.state)
 
     def plant_stage(c):

@@ -55,7 +55,7 @@ study) step study ${STUDY_S:-450} python3 -m experiments.sweep --design ${DESIGN
 recycle) # the study (Warp plant, stop at fall) as before (micro-batches of whole chunks) and through recycled slots
   WS="--design ${DESIGN:-default} --size ${SIZE:-4096} --duration ${DUR:-4} --robot $R --plant-impl warp --stop-at-fall --no-plots"
   # first MuJoCo Warp's kernel compilation (about 60 s, once per machine), so that no timed run pays it
-  step warp_warmup 150 python3 -m experiments.sweep $WS --size 16 --duration 0.05 --chunk 16 --out $OUT/warmup
+  step warp_warmup 150 python3 -m experiments.sweep $WS --size 16 --duration 1.02 --chunk 16 --out $OUT/warmup
   first=""
   for c in ${PLAIN_CHUNKS:-${CHUNK:-2048}}; do
     step study_plain$c ${PLAIN_S:-240} python3 -m experiments.sweep $WS --chunk $c --baseline-rollouts ${BASELINE_N:-2} --out $OUT/study_plain$c

@@ -43,7 +43,6 @@ TINY = {
     ("bench", "dynamics"): ["--batch", "1", "--repeats", "1", "--no-peer", "--no-split", "--no-estimation",
                             "--no-single"],
     ("run", "estimation-noise"): ["--cases", "6"],
-    ("bench", "closed-loop"): ["--batch", "1", "--duration", "0.02", "--chunk", "0", "--stages"],
     ("bench", "identification"): ["--samples", "300", "--trajectories", "2", "--held-out", "1",
                                   "--contact-cases", "4", "--simulator", "prescribed"],  # no MJX compilation
     # (no plant_step: one more MJX step to compile; the harness is the same for every case)
@@ -84,9 +83,10 @@ JOBS = {  # name: the examples it runs, in order
     "double-support": [("run", "double-support")],
     "identify": [("identify", "simulate-dataset"), ("identify", "inertial"), ("identify", "simulate-log"),
                  ("identify", "motors")],
-    "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "closed-loop"),
-                ("bench", "identification")],
-}  # (run actuation-study's example: tests/sim/test_closed_loop_actuation.py, on the program its tests compiled)
+    "studies": [("run", "estimation-noise"), ("bench", "loop-components"), ("bench", "identification")],
+}  # (run actuation-study's example: tests/sim/test_closed_loop_actuation.py, on the program its tests compiled;
+#    bench closed-loop's options: tests/cli/test_cli_studies.py, its computation replaced: a benchmark, whose
+#    closed loop of its own would be compiled for the example only)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -269,11 +269,11 @@ def _out(argv):
 
 
 def test_study_and_benchmark_examples():
-    """The examples of run estimation-noise and bench loop-components / closed-loop /
-    identification, each at a tiny size: every one exits 0 and leaves its files."""
+    """The examples of run estimation-noise and bench loop-components / identification, each at
+    a tiny size: every one exits 0 and leaves its files."""
     code, argvs, log = job("studies")
-    assert code == 0 and log.count("EXIT 0") == 4, log[-3000:]
-    noise, loopc, closed, ident = (_out(a) for a in argvs)
+    assert code == 0 and log.count("EXIT 0") == 3, log[-3000:]
+    noise, loopc, ident = (_out(a) for a in argvs)
     m = json.loads((noise / "metrics.json").read_text())
     assert m["force_error_N"]["median"] > 0 and np.isfinite(m["force_error_N"]["median"])
     assert _run_record(noise)["options"]["cases"] == 6
@@ -281,21 +281,13 @@ def test_study_and_benchmark_examples():
     cases = {r["case"] for r in rows}
     assert cases == {"control_step", "svd_6x12_default"} and all(r["batch"] == 1 for r in rows)
     assert all(r["ms_per_call"] > 0 for r in rows)
-    rows = json.loads((closed / "closed_loop_benchmark.json").read_text())["rows"]
-    assert [r["batch"] for r in rows] == [1] and rows[0]["duration_s"] == pytest.approx(0.02)
-    assert rows[0]["sim_seconds_per_wall_second"] > 0 and rows[0]["fell_fraction"] == 0.0
-    sp = rows[0]["stages"]  # the per-stage split of the time per control period
-    assert set(sp["stages"]) == {"plant", "sensors", "estimation", "controller", "actuation", "bookkeeping"}
-    assert sp["stages"]["plant"]["us_per_period"] > 0 and sp["stages"]["controller"]["us_per_period"] > 0
-    assert sp["sum_us_per_period"] == pytest.approx(sum(r["us_per_period"] for r in sp["stages"].values()))
     doc = json.loads((ident / "inertial_benchmark.json").read_text())
     assert doc["dataset"]["samples"] == 300 and doc["dataset"]["trajectories"] == 2
     assert doc["dataset"]["simulator"] == "prescribed"
     assert 0 < doc["base_parameters"]["n_base"] < doc["base_parameters"]["n_parameters"]
     assert doc["held_out_ft"] and "contact_wrench_estimation" in doc
     assert _run_record(ident)["options"]["samples"] == 300
-    for folder in (loopc, closed):
-        _run_record(folder)
+    _run_record(loopc)
 
 
 @pytest.mark.parametrize("name", ["double-support", "four-contacts"])

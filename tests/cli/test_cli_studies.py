@@ -189,6 +189,7 @@ def test_options_reach_the_modules(tmp_path, monkeypatch):
     import numpy as np
 
     from experiments import (
+        closed_loop_benchmark,
         identified_model_study,
         qp_force_reg,
         qp_vs_analytic,
@@ -205,6 +206,7 @@ def test_options_reach_the_modules(tmp_path, monkeypatch):
     monkeypatch.setattr(identified_model_study, "run", lambda *a: seen.setdefault("study", a) and {})
     monkeypatch.setattr(identified_model_study, "table", lambda res: "table")
     monkeypatch.setattr(sweep_baseline, "run_baseline", lambda d, table, n: seen.setdefault("baseline", (d, n)) and {})
+    monkeypatch.setattr(closed_loop_benchmark, "run", lambda a: seen.setdefault("closed", a) and {})
     jobs = [
         ("run", "tune", "--steps", "3", "--lr", "0.1", "--precision", "float32"),
         ("run", "qp-vs-analytic", "--controllers", "qp", "--qp-iters", "7", "--friction", "0.5"),
@@ -212,6 +214,8 @@ def test_options_reach_the_modules(tmp_path, monkeypatch):
         ("run", "identified-model-study", "--samples", "300", "--duration", "2", "--contact-cases", "0", "--seed",
          "3"),
         ("bench", "sweep-baseline", "--size", "8", "--rollouts", "1", "--duration", "1.5"),
+        ("bench", "closed-loop", "--batch", "1", "8", "--duration", "0.5", "--chunk", "8", "--stages",
+         "--precision", "float32"),
     ]
     for argv in jobs:
         code, _, err = call(*argv, "--out", tmp_path / argv[1])
@@ -223,6 +227,9 @@ def test_options_reach_the_modules(tmp_path, monkeypatch):
     assert seen["paper"][0] == [1e-3] and seen["paper"][1:] == (2.0, seen["paper"][2], "internal_force_reg")
     assert (tmp_path / "qp-force-reg" / "qp_internal_force_reg_float64.json").is_file()
     assert seen["study"] == ("iCubGazeboV2_5", 300, 2.0, 3, str(tmp_path / "identified-model-study"), 0)
+    a = seen["closed"]
+    assert (a.batches, a.duration, a.chunk, a.stages, a.float32, a.experiment) == ([1, 8], 0.5, 8, True, True,
+                                                                                   "double_support")
     d, n = seen["baseline"]
     assert (d["size"], d["duration"], n) == (8, 1.5, 1)
     assert (tmp_path / "sweep-baseline" / "sweep_baseline.json").is_file()
