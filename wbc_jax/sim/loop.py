@@ -260,9 +260,18 @@ def rollout_program(robot, plant: Plant, params: ControllerParams, cfg: LoopConf
     _, command0, pending0 = jax.tree_util.tree_map(
         lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(controller_period, d0, ctl0, pre0, 0))
     init = (d0, command0, ctl0, pre0, acc0, pending0)
-    return RolloutProgram(init=init, step=step, n_iters=cfg.n_control + 1, acc=lambda c: c[4],
-                          with_acc=lambda c, a: c[:4] + (a,) + c[5:],
-                          result=lambda c: reducer.finalize(c[4]) if reducer is not None else None)
+    return RolloutProgram(init=init, step=step, n_iters=cfg.n_control + 1, acc=carry_acc, with_acc=carry_with_acc,
+                          result=lambda c: reducer.finalize(carry_acc(c)) if reducer is not None else None)
+
+
+def carry_acc(carry):
+    """The reducer's running reduction in a :class:`RolloutProgram`'s carry."""
+    return carry[4]
+
+
+def carry_with_acc(carry, acc):
+    """A :class:`RolloutProgram`'s carry with the running reduction ``acc``."""
+    return carry[:4] + (acc,) + carry[5:]
 
 
 def _controller_config(cfg: ControllerConfig) -> ControllerConfig:

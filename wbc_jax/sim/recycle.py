@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wbc_jax._precision import full_float32_matmuls
-from wbc_jax.sim.loop import rollout_program
+from wbc_jax.sim.loop import carry_acc, carry_with_acc, rollout_program
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,11 +86,15 @@ def recycled_rollouts(make, P, idx, *, slots: int, swap_every: int = 1):
         raise ValueError(f"recycled_rollouts: slots and swap_every must be >= 1, got {slots} and {swap_every}")
     b = min(slots, n)
 
-    def program(p, i):
+    def inputs(p, i):
         kw = dict(make(p, i))
         inner = kw.pop("reducer", None)
         if inner is None:
             raise ValueError("recycled_rollouts: make(p, i) must give a reducer (a slot keeps only its reduction)")
+        return kw, inner
+
+    def program(p, i):  # (traced in the slot functions that need the rollout itself: init and step)
+        kw, inner = inputs(p, i)
         return rollout_program(**kw, reducer=_SlotReducer(inner)), inner
 
     def init_slot(p, i):
@@ -99,20 +103,19 @@ def recycled_rollouts(make, P, idx, *, slots: int, swap_every: int = 1):
     def step_slot(p, i, carry, k):
         prog, inner = program(p, i)
         carry, _ = prog.step(carry, k)
-        acc = prog.acc(carry)
+        acc = carry_acc(carry)
         ended = acc["ended"] | (k >= prog.n_iters - 1) | _inner_halted(inner, acc["inner"])
-        return prog.with_acc(carry, dict(acc, ended=ended))
+        return carry_with_acc(carry, dict(acc, ended=ended))
 
     def result_slot(p, i, carry):
-        prog, _ = program(p, i)
-        return prog.result(carry)
+        return inputs(p, i)[1].finalize(carry_acc(carry)["inner"])
 
     def rows(r):
         r = jnp.minimum(r, n - 1)
         return jax.tree_util.tree_map(lambda x: x[r], P), idx[r]
 
-    def ended_of(row, carry):
-        return jax.vmap(lambda p, i, c: program(p, i)[0].acc(c)["ended"])(*rows(row), carry)
+    def ended_of(carry):
+        return carry_acc(carry)["ended"]
 
     row0 = jnp.arange(b, dtype=jnp.int32)
     carry0 = jax.vmap(init_slot)(*rows(row0))
@@ -130,7 +133,7 @@ def recycled_rollouts(make, P, idx, *, slots: int, swap_every: int = 1):
         row, k, carry, nxt, out = state
         row, k, carry = jax.lax.fori_loop(0, swap_every, period, (row, k, carry))
         live = row < n
-        ended = live & ended_of(row, carry)
+        ended = live & ended_of(carry)
         res = jax.vmap(result_slot)(*rows(row), carry)
         dest = jnp.where(ended, row, n)  # n: dropped
         out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out, res)
