@@ -171,7 +171,8 @@ def one_robot_step(robot, states, problem, build, step, repeats, iters):
         return H, g, A, b, C, d, np.asarray(p.T, np.float64), np.asarray(p.t0, np.float64)
 
     t_build = _median_time(build_j, (s1,), repeats)  # model quantities and the QP, both paths' common part
-    H, g, A, b, C, d, _, _ = as_numpy(build_j(s0))
+    arrs0 = as_numpy(build_j(s0))
+    H, A, C = arrs0[0], arrs0[2], arrs0[4]
     nx, ne, ni = H.shape[0], A.shape[0], C.shape[0]
     lower = np.full(ni, -1e30)
 
@@ -187,7 +188,7 @@ def one_robot_step(robot, states, problem, build, step, repeats, iters):
         r = qp.results
         return T @ r.x + t0, r.info.status == proxsuite.proxqp.PROXQP_SOLVED, (r.x.copy(), r.y.copy(), r.z.copy())
 
-    _, ok0, guess = solve_prox(as_numpy(build_j(s0)))
+    _, ok0, guess = solve_prox(arrs0)
 
     def prox_step(s):
         return solve_prox(as_numpy(build_j(s)), guess)

@@ -119,7 +119,7 @@ from pathlib import Path
 import numpy as np
 
 from wbc_jax.sim.sweep import (FORMAT_VERSION, ChunkRunner, InjectedFailure, Store, atomic_json,  # noqa: F401
-                               atomic_write_bytes, check_value, design_hash, device_memory_limit, expand_table,
+                               atomic_write_bytes, check_recycling, check_value, design_hash, device_memory_limit, expand_table,
                                normalize_axes, npz_bytes, open_store, run_chunks)
 
 DEFAULT_DESIGN = {
@@ -373,11 +373,7 @@ def run_sweep(design="default", size=None, out="results/sweep", *, duration=None
     table = expand_design(d)
     raw = dict(raw, size=d["size"], duration=d["duration"], robot=d["robot"])
     check_knee_bend(d)
-    for name, v, lo in (("slots", slots, 1), ("swap_every", swap_every, 1)):
-        if v is not None and (isinstance(v, bool) or int(v) != v or v < lo):
-            raise _errors().DesignError(f"{name} must be an integer >= {lo}, got {v!r}")
-    if slots is not None and micro_batch is not None:
-        raise _errors().DesignError("give --slots or --micro-batch, not both (the slots take the micro-batch's place)")
+    check_recycling(slots, swap_every, micro_batch)  # (before anything is written; the runner comes later)
     if d.get("plant_impl", "jax") == "warp":
         from wbc_jax.sim import warp_unavailable
 

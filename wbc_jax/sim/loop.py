@@ -164,9 +164,7 @@ def rollout_program(robot, plant: Plant, params: ControllerParams, cfg: LoopConf
     def joint_torque(d):
         return (d.qfrc_actuator + d.qfrc_passive)[m.nv - nj:]
 
-    stop_flag = getattr(reducer, "stops", False)
-    traced_stop = not isinstance(stop_flag, (bool, np.bool_))
-    stops = traced_stop or bool(stop_flag)  # False: no parking code at all
+    stops = reducer_may_stop(reducer)  # False: no parking code at all
     park_qpos = d0.qpos.at[2].add(PARK_HEIGHT)
 
     def plant_step(d, command, first, halted):
@@ -237,9 +235,7 @@ def rollout_program(robot, plant: Plant, params: ControllerParams, cfg: LoopConf
     def step(carry, i):
         d, command, ctl, pre, acc, pending = carry
         first = i == 0
-        halted = reducer.halted(acc) if stops else False
-        if traced_stop:
-            halted = halted & stop_flag  # a traced flag: this row stops only if it is true
+        halted = reducer_halted(reducer, acc) if stops else False
         d, pre, plant_log = plant_period(d, command, pre, first, halted)
         log = dict(pending, **plant_log)  # period i - 1
         scan_tick(i - 1)  # progress bars (a no-op unless one is active when the loop is traced)
@@ -262,6 +258,22 @@ def rollout_program(robot, plant: Plant, params: ControllerParams, cfg: LoopConf
     init = (d0, command0, ctl0, pre0, acc0, pending0)
     return RolloutProgram(init=init, step=step, n_iters=cfg.n_control + 1, acc=carry_acc, with_acc=carry_with_acc,
                           result=lambda c: reducer.finalize(carry_acc(c)) if reducer is not None else None)
+
+
+def reducer_may_stop(reducer) -> bool:
+    """Whether ``reducer`` can halt a rollout: its ``stops`` is ``True`` or a traced flag."""
+    flag = getattr(reducer, "stops", False)
+    return not isinstance(flag, (bool, np.bool_)) or bool(flag)
+
+
+def reducer_halted(reducer, acc):
+    """Traced: whether ``reducer`` halts the rollout at ``acc`` (its ``halted``, and with a traced
+    ``stops`` flag only in the rows where the flag is true)."""
+    if not reducer_may_stop(reducer):
+        return jnp.zeros((), bool)
+    flag = reducer.stops
+    halted = reducer.halted(acc)
+    return halted if isinstance(flag, (bool, np.bool_)) else halted & flag
 
 
 def carry_acc(carry):

@@ -24,10 +24,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from wbc_jax._precision import full_float32_matmuls
-from wbc_jax.sim.loop import carry_acc, carry_with_acc, rollout_program
+from wbc_jax.sim.loop import carry_acc, carry_with_acc, reducer_halted, rollout_program
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,14 +48,6 @@ class _SlotReducer:
 
     def finalize(self, a):
         return self.inner.finalize(a["inner"])
-
-
-def _inner_halted(inner, acc):
-    """Whether the inner reducer stops the rollout at ``acc`` (its ``stops`` a Python or traced flag)."""
-    flag = getattr(inner, "stops", False)
-    if isinstance(flag, (bool, np.bool_)):
-        return inner.halted(acc) if flag else jnp.zeros((), bool)
-    return inner.halted(acc) & flag
 
 
 def _select(take, fresh, old):
@@ -104,7 +95,7 @@ def recycled_rollouts(make, P, idx, *, slots: int, swap_every: int = 1):
         prog, inner = program(p, i)
         carry, _ = prog.step(carry, k)
         acc = carry_acc(carry)
-        ended = acc["ended"] | (k >= prog.n_iters - 1) | _inner_halted(inner, acc["inner"])
+        ended = acc["ended"] | (k >= prog.n_iters - 1) | reducer_halted(inner, acc["inner"])
         return carry_with_acc(carry, dict(acc, ended=ended))
 
     def result_slot(p, i, carry):

@@ -397,6 +397,16 @@ def device_memory_limit(dev, override=None):
     return avail // n_cpu
 
 
+def check_recycling(slots, swap_every, micro_batch):
+    """``DesignError`` naming the culprit unless ``slots`` (``None``: no recycling) and
+    ``swap_every`` are integers >= 1 and the slots do not come with a micro-batch."""
+    for name, v in (("slots", slots), ("swap_every", swap_every)):
+        if v is not None and (isinstance(v, bool) or int(v) != v or v < 1):
+            raise DesignError(f"{name} must be an integer >= 1, got {v!r}")
+    if slots is not None and micro_batch is not None:
+        raise DesignError("give --slots or --micro-batch, not both (the slots take the micro-batch's place)")
+
+
 class ChunkRunner(abc.ABC):
     """Compiles and runs chunks of one design on a set of local devices.
 
@@ -430,13 +440,10 @@ class ChunkRunner(abc.ABC):
         self.splits = []
         self.memory = {}
         self.one_world = bool(one_world)
-        if slots is not None and micro_batch is not None:
-            raise DesignError("give the rollout slots or the micro-batch, not both (slots take its place)")
-        if slots is not None and (int(slots) != slots or slots < 1):
-            raise DesignError(f"slots must be an integer >= 1, got {slots!r}")
-        if int(swap_every) != swap_every or swap_every < 1:
-            raise DesignError(f"swap_every must be an integer >= 1, got {swap_every!r}")
+        check_recycling(slots, swap_every, micro_batch)
         self.recycle = slots is not None
+        if self.recycle and self.rollout_inputs is None:
+            raise DesignError(f"{type(self).__name__} has no rollout_inputs: it cannot recycle rollout slots")
         if self.recycle:
             self.micro = int(slots)
         self.swap_every = int(swap_every)
@@ -445,9 +452,9 @@ class ChunkRunner(abc.ABC):
     def rollout_fn(self, micro, local_n):
         """``fn(p, i)``: the traced metrics of one rollout (see the class doc)."""
 
-    def rollout_inputs(self, slots, local_n):
-        """``make(p, i)``: the :func:`wbc_jax.sim.rollout` arguments of one rollout (with ``slots``)."""
-        raise NotImplementedError(f"{type(self).__name__} has no rollout_inputs: it cannot recycle rollout slots")
+    # ``rollout_inputs(slots, local_n)`` -> ``make(p, i)``, the :func:`wbc_jax.sim.rollout`
+    # arguments of one rollout: a method of the subclasses that can recycle slots (class doc)
+    rollout_inputs = None
 
     def _local_fn(self, micro, local_n):
         import jax
